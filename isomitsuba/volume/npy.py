@@ -1,0 +1,91 @@
+"""NumPy ``.npy`` files: a bare 3-D numeric array in tensor order (Z, Y, X).
+
+The file carries no geometry: pass ``spacing`` / ``origin`` (X, Y, Z) or get 1 and 0.
+Pickles are never loaded (``allow_pickle=False``): an object array is refused with a
+message, not executed. The header (dtype, shape) is read and checked before the data
+are mapped (``mmap_mode='r'``), so an absurd shape is refused without allocating.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from ..errors import VolumeDataError, VolumeFormatError
+from .volume import MAX_SAMPLES, Volume
+
+MAGIC = np.lib.format.MAGIC_PREFIX
+# Format 3.0 differs from 2.0 only in header text encoding (utf-8 vs latin-1).
+_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0,
+                   (2, 0): np.lib.format.read_array_header_2_0,
+                   (3, 0): np.lib.format.read_array_header_2_0}
+
+
+def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
+    """Return (shape, dtype, data offset) from an open ``.npy`` file's header."""
+    magic = f.read(len(MAGIC))
+    if not magic:
+        raise VolumeFormatError(f"{path}: empty file; expected a .npy header")
+    if magic != MAGIC:
+        raise VolumeFormatError(
+            f"{path}: not a .npy file: expected magic {MAGIC!r}, found {magic!r} "
+            f"(.npz archives and pickles are not read)")
+    f.seek(0)
+    try:
+        version = np.lib.format.read_magic(f)
+        if version not in _HEADER_READERS:
+            raise ValueError(f"unsupported .npy format version {version}, expected one "
+                             f"of {sorted(_HEADER_READERS)}")
+        shape, _, dtype = _HEADER_READERS[version](f)
+    except (ValueError, EOFError) as e:
+        raise VolumeFormatError(f"{path}: malformed .npy header: {e}") from e
+    return shape, dtype, f.tell()
+
+
+def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
+    """Read a 3-D (Z, Y, X) numeric array from a ``.npy`` file into a :class:`Volume`.
+
+    ``spacing`` and ``origin`` are in (X, Y, Z) order; default 1 and (0, 0, 0).
+    Bool, integer and floating dtypes are accepted and converted to float32.
+    """
+    with open(path, "rb") as f:
+        shape, dtype, offset = _read_header(path, f)
+        size = os.fstat(f.fileno()).st_size
+
+    # ---------------- Refuse from the header alone, before mapping anything
+    if dtype.hasobject:
+        raise VolumeFormatError(
+            f"{path}: .npy file holds Python objects (dtype {dtype}); isomitsuba never "
+            f"unpickles: expected a numeric array")
+    if dtype.kind not in "biuf":
+        raise VolumeFormatError(
+            f"{path}: unsupported .npy dtype {dtype}: expected bool, integer or float")
+    if len(shape) != 3:
+        raise VolumeDataError(
+            f"{path}: expected a 3-D array in (Z, Y, X) order, found {len(shape)}-D "
+            f"with shape {shape}")
+    count = int(np.prod(shape, dtype=object))  # exact: no int64 overflow
+    if count > MAX_SAMPLES:
+        raise VolumeDataError(
+            f"{path}: volume of {count} samples (shape {shape}) exceeds the limit of "
+            f"{MAX_SAMPLES}; crop or downsample it first")
+    expected = offset + count * dtype.itemsize
+    if size < expected:  # trailing bytes are tolerated, as np.load does
+        raise VolumeFormatError(
+            f"{path}: truncated .npy file: expected {expected} bytes for shape {shape} "
+            f"{dtype}, found {size}")
+
+    # ---------------- Map, then copy: the Volume must not hold the file open
+    try:
+        mapped = np.load(path, mmap_mode="r", allow_pickle=False)
+        data = np.array(mapped)
+    except (ValueError, EOFError, OSError) as e:
+        raise VolumeFormatError(f"{path}: malformed .npy file: {e}") from e
+    del mapped
+    try:
+        return Volume(data,
+                      spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
+                      origin=(0.0, 0.0, 0.0) if origin is None else origin)
+    except VolumeDataError as e:
+        raise VolumeDataError(f"{path}: {e}") from e
