@@ -1,0 +1,84 @@
+"""Marmitt et al.'s exact intersection: split the cubic at its extrema, bracket, refine.
+
+Marmitt, Kleer, Wald, Friedrich, Slusallek, "Fast and Accurate Ray-Voxel Intersection
+Techniques for Iso-Surface Ray Tracing", VMV 2004.
+
+On ``[s0, s1]`` the cubic is monotone between the real roots of its derivative, so
+splitting there yields at most three intervals, each with at most one root; the first
+interval whose end values differ in sign (or touch zero) holds the first root. The
+traversal only *brackets* inside its loop; :func:`refine` runs once per ray afterwards,
+which is far cheaper than refining in every visited cell.
+
+Convention: a value exactly 0 at an interval end counts as a crossing, so a ray that
+touches the surface tangentially at an extremum with f == 0 reports a hit; tangent
+touches that stay on one side in float32 are misses.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+
+from .cubic import eval_cubic, eval_cubic_deriv
+
+
+def _brackets(f_lo, f_hi):
+    """True where [f_lo, f_hi] contains a zero: a sign change or an end exactly 0.
+    Written with comparisons, not a product, which would underflow for tiny values."""
+    return ((f_lo <= 0) & (f_hi >= 0)) | ((f_lo >= 0) & (f_hi <= 0))
+
+
+def _derivative_roots(k, s0, s1):
+    """Both roots of the derivative 3a s^2 + 2b s + c, sorted, with roots that are
+    complex or outside (s0, s1) replaced by s1 (which collapses their interval)."""
+    a, b, c, _ = k
+    qa, qb = 3 * a, 2 * b
+    disc = dr.fma(qb, qb, -4 * qa * c)
+    # Numerically stable quadratic formula; q == 0 only when qb == disc == 0
+    q = -0.5 * (qb + dr.copysign(dr.sqrt(dr.maximum(disc, 0)), qb))
+    r1 = q / qa          # inf/NaN when the derivative is linear (qa == 0): dropped below
+    r2 = c / q
+    r2 = dr.select(qa == 0, -c / qb, r2)
+    valid = disc >= 0
+    r1 = dr.select(valid & (r1 > s0) & (r1 < s1), r1, s1)
+    r2 = dr.select(valid & (r2 > s0) & (r2 < s1), r2, s1)
+    return dr.minimum(r1, r2), dr.maximum(r1, r2)
+
+
+def bracket(k, s0, s1, f0=None, f1=None):
+    """First root bracket of the cubic ``k`` on ``[s0, s1]``.
+
+    Returns ``(hit, lo, hi)``: where ``hit``, the first root lies in ``[lo, hi]`` and
+    the cubic is monotone there. ``f0``/``f1`` may pass already known end values.
+    """
+    if f0 is None:
+        f0 = eval_cubic(k, s0)
+    if f1 is None:
+        f1 = eval_cubic(k, s1)
+    e1, e2 = _derivative_roots(k, s0, s1)
+    fe1, fe2 = eval_cubic(k, e1), eval_cubic(k, e2)
+    hit_a, hit_b, hit_c = _brackets(f0, fe1), _brackets(fe1, fe2), _brackets(fe2, f1)
+    lo = dr.select(hit_a, s0, dr.select(hit_b, e1, e2))
+    hi = dr.select(hit_a, e1, dr.select(hit_b, e2, s1))
+    return hit_a | hit_b | hit_c, lo, hi
+
+
+def refine(k, lo, hi, iterations: int = 6):
+    """Root of the cubic ``k`` inside the monotone bracket ``[lo, hi]``.
+
+    Safeguarded Newton: each step keeps an inclusive bracket and falls back to bisection
+    when the Newton step leaves it, so it cannot diverge. Plain regula falsi stalls on
+    one-sided convergence; this reaches float32 accuracy in about 4 steps. ``iterations``
+    is unrolled into the kernel (a small fixed count).
+    """
+    f_lo = eval_cubic(k, lo)
+    rising = f_lo <= 0                      # orientation of the monotone bracket
+    x = 0.5 * (lo + hi)
+    for _ in range(iterations):
+        fx = eval_cubic(k, x)
+        below = (fx <= 0) == rising         # root lies above x
+        lo = dr.select(below, x, lo)
+        hi = dr.select(below, hi, x)
+        xn = x - fx / eval_cubic_deriv(k, x)
+        xn = dr.select((xn >= lo) & (xn <= hi), xn, 0.5 * (lo + hi))
+        x = dr.select(fx == 0, x, xn)       # an exact root stays put
+    return x

@@ -1,0 +1,43 @@
+"""Scene queries that see both native shapes and iso-surfaces (the Mitsuba 3.9.1 bridge).
+
+Mitsuba 3.9.1's ray tracer cannot call Python shapes, so a scene holds an
+``IsoSurfaceStandIn`` (a native mesh that is never hit) for each iso-surface. These
+helpers combine Mitsuba's native ``scene.ray_intersect`` / ``scene.ray_test`` with the
+iso-surfaces' own intersection routines, giving the closest hit over all shapes. Once
+:class:`~isomitsuba.shape.IsoSurface` derives from ``mi.Shape`` (Mitsuba after 3.9.1),
+they reduce to the plain scene calls.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+
+def isosurfaces(scene) -> list:
+    """The :class:`~isomitsuba.shape.IsoSurface` objects of ``scene``, in shape order."""
+    return [s.isosurface for s in scene.shapes() if hasattr(s, "isosurface")]
+
+
+def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
+    """Closest surface interaction over the native shapes and the iso-surfaces ``isos``."""
+    active = mi.Bool(active)
+    si = scene.ray_intersect(ray, ray_flags, mi.Bool(True), active)
+    for iso in isos:
+        # Only hits in front of the best one so far count
+        clipped = mi.Ray3f(ray)
+        clipped.maxt = dr.minimum(ray.maxt, si.t)
+        pi = iso.ray_intersect_preliminary(clipped, active=active)
+        closer = active & pi.is_valid()
+        si = dr.select(closer, iso.compute_surface_interaction(ray, pi, ray_flags,
+                                                               active=closer), si)
+    return si
+
+
+def ray_test(scene, ray, isos, active=True):
+    """Whether anything, native or iso-surface, blocks ``ray`` within ``[0, ray.maxt]``."""
+    active = mi.Bool(active)
+    hit = scene.ray_test(ray, active)
+    for iso in isos:
+        hit |= iso.ray_test(ray, active & ~hit)
+    return hit

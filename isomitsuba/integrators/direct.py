@@ -1,0 +1,122 @@
+"""``isodirect``: direct illumination of scenes with iso-surfaces and native shapes.
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - shading
+     - string
+     - ``phong``: the study's local illumination model, from every emitter of the scene;
+       ``bsdf``: the surface's Mitsuba BSDF evaluated under one sampled emitter per
+       sample (emitter sampling only, no MIS). (Default: ``phong``)
+   * - ambient
+     - float
+     - Phong ambient weight, times the surface's diffuse reflectance. (Default: 0.1)
+   * - specular
+     - float
+     - Phong specular weight (white highlights). (Default: 0.3)
+   * - exponent
+     - float
+     - Phong specular exponent. (Default: 32)
+   * - shadows
+     - boolean
+     - Trace shadow rays to the emitters. (Default: true)
+   * - hide_emitters
+     - boolean
+     - Hide directly visible emitters (environment, area lights). (Default: false)
+
+Phong shading is two-sided (the normal is flipped towards the viewer); its diffuse
+colour is the BSDF's ``eval_diffuse_reflectance``. Light arrives from each emitter's
+``sample_direction``: radiant intensity over squared distance for a point light,
+irradiance for a directional one.
+
+In XML: ``<integrator type="isodirect"><string name="shading" value="bsdf"/></integrator>``;
+in Python: ``{"type": "isodirect", "shading": "phong", "exponent": 16}``.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from ..errors import check_choice
+from . import bridge
+
+SHADING = ("phong", "bsdf")
+
+
+class IsoDirectIntegrator(mi.SamplingIntegrator):
+    """Direct illumination, Phong or BSDF, over native shapes and iso-surfaces."""
+
+    def __init__(self, props):
+        super().__init__(props)
+        self.shading = check_choice("shading", props.get("shading", "phong"), SHADING)
+        self.ambient = props.get("ambient", 0.1)
+        self.specular = props.get("specular", 0.3)
+        self.exponent = props.get("exponent", 32.0)
+        self.shadows = props.get("shadows", True)
+        self.hide_emitters = props.get("hide_emitters", False)
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        isos = bridge.isosurfaces(scene)
+        ray = mi.Ray3f(ray)
+        active = mi.Bool(active)
+
+        # ---------------------- Primary hit over all shapes ----------------------
+        si = bridge.ray_intersect(scene, ray, isos, active)
+        valid = active & si.is_valid()
+
+        # ---------------------- Directly visible emitters ------------------------
+        result = mi.Spectrum(0)
+        if not self.hide_emitters:
+            result += si.emitter(scene, active).eval(si, active)
+
+        bsdf = si.bsdf(ray)
+        if self.shading == "phong":
+            result += self._phong(scene, sampler, si, bsdf, ray, isos, valid)
+        else:
+            result += self._bsdf(scene, sampler, si, bsdf, isos, valid)
+        return result, valid, []
+
+    def _visible(self, scene, si, ds, isos, active):
+        """Shadow test from ``si`` to the emitter sample ``ds``."""
+        if not self.shadows:
+            return active
+        shadow = si.spawn_ray_to(ds.p)
+        return active & ~bridge.ray_test(scene, shadow, isos, active)
+
+    def _phong(self, scene, sampler, si, bsdf, ray, isos, active):
+        # ---------------------- Phong local illumination -------------------------
+        base = bsdf.eval_diffuse_reflectance(si, active)
+        view = -ray.d
+        n = dr.select(dr.dot(si.n, view) < 0, -si.n, si.n)     # two-sided
+        result = self.ambient * base
+        for emitter in scene.emitters():
+            ds, light = emitter.sample_direction(si, sampler.next_2d(active), active)
+            lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0))
+            cos_l = dr.dot(n, ds.d)
+            lit &= cos_l > 0
+            refl = 2 * cos_l * n - ds.d
+            highlight = dr.power(dr.maximum(dr.dot(refl, view), 0), self.exponent)
+            result += dr.select(lit, light * (base * cos_l + self.specular * highlight), 0)
+        return result
+
+    def _bsdf(self, scene, sampler, si, bsdf, isos, active):
+        # ---------------------- BSDF under one sampled emitter -------------------
+        ctx = mi.BSDFContext()
+        ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), False,
+                                                       active)
+        lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0))
+        value = bsdf.eval(ctx, si, si.to_local(ds.d), lit)
+        return dr.select(lit, value * em_weight, 0)
+
+    def aov_names(self):
+        return []
+
+    def to_string(self):
+        return f"IsoDirectIntegrator[shading={self.shading}, shadows={self.shadows}]"
+
+
+mi.register_integrator("isodirect", lambda props: IsoDirectIntegrator(props))

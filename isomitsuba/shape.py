@@ -1,0 +1,323 @@
+"""The ``isosurface`` shape: a level set of a trilinearly interpolated volume, ray cast
+directly (no triangle mesh in between).
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - filename
+     - string
+     - Volume file (``.den``, ``.vol``, ``.npy``); relative paths are resolved like any
+       Mitsuba file. Exactly one of ``filename`` and ``data`` is required.
+   * - data
+     - tensor
+     - Samples in tensor order (Z, Y, X), e.g. ``mi.TensorXf(array)`` in a Python dict.
+   * - iso
+     - float
+     - Iso-value; must lie strictly inside the data range. (Default: middle of the range)
+   * - spacing
+     - float or vector
+     - Node spacing along (X, Y, Z) in object units, for anisotropic voxels; overrides
+       the file's. (Default: from the file, else 1)
+   * - method
+     - string
+     - Intersection method, one of ``cell.METHODS``. (Default: ``marmitt``)
+   * - normals
+     - string
+     - ``exact`` (analytic gradient of the cell's interpolant) or ``grid`` (central
+       differences at vertices, trilinearly interpolated). (Default: ``exact``)
+   * - traversal
+     - string
+     - ``dda`` (every cell) or ``macrocell`` (DDA that skips empty min-max bricks).
+       (Default: ``macrocell``)
+   * - brick
+     - integer
+     - Cells per brick edge for ``macrocell``, a power of two. (Default: 4)
+   * - to_world
+     - transform
+     - Object-to-world transform. Object space is the volume's own frame: node
+       (i, j, k) at ``(i, j, k) * spacing``. (Default: identity)
+   * - (bsdf)
+     - BSDF
+     - The surface's BSDF. (Default: ``diffuse``)
+
+Normals face the lower-value side of the iso-surface (``n = -grad f / |grad f|``).
+
+In XML::
+
+    <shape type="isosurface">
+        <string name="filename" value="brainsmall.den"/>
+        <float name="iso" value="35"/>
+        <bsdf type="diffuse"/>
+    </shape>
+
+In Python::
+
+    mi.load_dict({"type": "isosurface", "data": mi.TensorXf(array), "iso": 0.5})
+
+**Mitsuba 3.9.1 bridge.** :class:`IsoSurface` implements the Python-shape API that
+Mitsuba adopts after 3.9.1 (``bbox``, ``primitive_count``, ``ray_intersect_preliminary``,
+``compute_surface_interaction``, ``ray_test``); changing its base class to ``mi.Shape``
+makes it a true shape. 3.9.1 cannot call Python shapes from its ray tracer, so the
+registered plugin returns :class:`IsoSurfaceStandIn`, a native mesh that carries the
+BSDF and the bounding box but whose single triangle is degenerate (never hit); the
+project's integrators find stand-ins in the scene and intersect their iso-surfaces
+themselves (see ``docs/bridge.md``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .cell import METHODS, NORMALS
+from .cell.cubic import cubic_coefficients
+from .cell.normals import exact_gradient, interpolated_gradient, vertex_gradients
+from .data import resolve_data_file
+from .errors import ParameterError, check_choice
+from .traversal.dda import CORNERS, GridBuffers, first_cell, local_origin
+from .traversal.macrocell import brick_minmax
+from .volume import Volume, read_volume
+
+TRAVERSALS = ("macrocell", "dda")
+PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
+              "brick", "to_world")
+
+
+def _get(props, name, default=None):
+    """Read one property from a ``mi.Properties`` or a plain dict."""
+    if isinstance(props, dict):
+        return props.get(name, default)
+    return props[name] if props.has_property(name) else default
+
+
+def _check_unknown(props):
+    """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
+    keys = props.keys()
+    for key in keys:
+        if key in PARAMETERS:
+            continue
+        value = props[key] if not isinstance(props, dict) else props[key]
+        if isinstance(value, mi.BSDF):
+            continue
+        raise ParameterError(
+            f'isosurface: unknown parameter "{key}"; valid parameters: '
+            f'{", ".join(PARAMETERS)} and a nested <bsdf>')
+
+
+def _load_volume(props, spacing) -> Volume:
+    filename, data = _get(props, "filename"), _get(props, "data")
+    if (filename is None) == (data is None):
+        raise ParameterError('isosurface: give exactly one of "filename" and "data"')
+    if filename is not None:
+        return read_volume(resolve_data_file(str(filename)), spacing=spacing)
+    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
+
+
+class IsoSurface:
+    """Iso-surface of a volume, written to Mitsuba's Python-shape API (see module doc).
+
+    Construct it from ``mi.Properties`` (as the plugin system does) or from a dict with
+    the same keys, where ``data`` may also be a numpy array.
+    """
+
+    def __init__(self, props):
+        _check_unknown(props)
+        spacing = _get(props, "spacing")
+        if spacing is not None:
+            spacing = np.array(spacing, dtype=np.float64).reshape(-1)
+        self.volume = _load_volume(props, spacing)
+        self.method = check_choice("method", str(_get(props, "method", "marmitt")), METHODS)
+        self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
+        self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),
+                                      TRAVERSALS)
+        brick = int(_get(props, "brick", 4))
+        if brick < 2 or brick & (brick - 1):
+            raise ParameterError(f"isosurface: brick must be a power of two >= 2, got {brick}")
+        self.brick = brick if self.traversal == "macrocell" else 1
+
+        lo, hi = self.volume.value_range
+        iso = _get(props, "iso")
+        self._iso = mi.Float(0)
+        self.set_iso(0.5 * (lo + hi) if iso is None else iso)
+
+        # ---- Placement: grid space -> object space (spacing) -> world (to_world)
+        to_world = _get(props, "to_world")
+        to_world = (mi.ScalarTransform4f() if to_world is None else
+                    mi.ScalarTransform4f(np.array(to_world.matrix, dtype=np.float32)))
+        self._grid_to_world_s = to_world @ mi.ScalarTransform4f().scale(
+            mi.ScalarVector3f(self.volume.spacing))
+        # Opaque, so that moving the shape does not bake constants into the kernel
+        self._to_grid = mi.Transform4f(self._grid_to_world_s.inverse())
+        self._grid_to_world = mi.Transform4f(self._grid_to_world_s)
+        dr.make_opaque(self._to_grid, self._grid_to_world)
+
+        self._grid = self._build_grid()
+        self._shape_ptr = dr.zeros(mi.ShapePtr)
+        self._bracket, self._refine = METHODS[self.method]
+
+    # ------------------------------------------------------------------ setup
+    def _build_grid(self) -> GridBuffers:
+        """Upload exactly the data the chosen methods read."""
+        v = self.volume.data
+        # A Dr.Jit-owned copy: arrays mapped straight from numpy get scalar gathers
+        values = dr.copy(mi.Float(v.ravel()))
+        grid = GridBuffers(values=values, shape_xyz=self.volume.shape_xyz, brick=self.brick)
+        if self.brick > 1:
+            mins, maxs = brick_minmax(v, self.brick)
+            grid.mins, grid.maxs = dr.copy(mi.Float(mins.ravel())), dr.copy(mi.Float(maxs.ravel()))
+            grid.bricks_xyz = mins.shape[::-1]
+        if self.normals == "grid":
+            grid.gradients = dr.copy(mi.Float(vertex_gradients(v).ravel()))
+        dr.eval(grid.values, grid.mins, grid.maxs, grid.gradients)
+        return grid
+
+    @property
+    def iso(self) -> float:
+        """The current iso-value."""
+        return self._iso_value
+
+    def set_iso(self, iso: float):
+        """Change the iso-value. It is an opaque kernel input: nothing is rebuilt and no
+        kernel is recompiled (the min-max bricks are iso-independent)."""
+        self._iso_value = self.volume.check_iso(iso)
+        self._iso = dr.opaque(mi.Float, self._iso_value)
+
+    def bind(self, shape):
+        """Report hits as belonging to ``shape`` (the native stand-in in 3.9.1)."""
+        self._shape_ptr = mi.ShapePtr(shape)
+
+    # --------------------------------------------------------- shape interface
+    def bbox(self) -> mi.ScalarBoundingBox3f:
+        bb = mi.ScalarBoundingBox3f()
+        for corner in CORNERS:
+            bb.expand(self._grid_to_world_s @ mi.ScalarPoint3f(
+                [c * (n - 1) for c, n in zip(corner, self.volume.shape_xyz)]))
+        return bb
+
+    def primitive_count(self) -> int:
+        return 1
+
+    def _grid_ray(self, ray):
+        """The ray in grid space; same parameter t as in world space."""
+        return self._to_grid @ ray.o, self._to_grid @ ray.d
+
+    def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
+        """First hit along ``ray`` within ``[0, ray.maxt]`` (``t = inf`` where none)."""
+        o, d = self._grid_ray(ray)
+        active = mi.Bool(active)
+
+        # ---- Clip the ray to the grid box [0, n-1]^3
+        hi = mi.Vector3f([n - 1 for n in self.volume.shape_xyz])
+        inv_d = dr.rcp(d)
+        t0, t1 = (0 - o) * inv_d, (hi - o) * inv_d
+        inside = (o >= 0) & (o <= hi)
+        t_min = dr.select(d == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
+        t_max = dr.select(d == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
+        t_near = dr.maximum(dr.max(t_min), 0)
+        t_far = dr.minimum(dr.min(t_max), ray.maxt)
+        active &= t_near <= t_far
+
+        # ---- Traverse, bracketing the first root inside the loop ...
+        o_e = dr.fma(d, t_near, o)
+        hit = first_cell(self._grid, o_e, d, t_far - t_near, self._iso, self._bracket, active)
+
+        # ---- ... and refine it once per ray afterwards
+        c = self._grid.corners(hit.cell, self._iso, hit.found)
+        k = cubic_coefficients(c, local_origin(o_e, d, hit.s_cell, hit.cell), d)
+        sigma = self._refine(k, hit.lo, hit.hi)
+        t = t_near + (hit.s_cell + sigma)
+        found = hit.found & (t <= ray.maxt)
+
+        pi = dr.zeros(mi.PreliminaryIntersection3f)
+        pi.valid = found
+        pi.t = dr.select(found, t, dr.inf)
+        pi.prim_index = dr.select(found, self._grid.node_index(hit.cell), 0)
+        pi.shape = dr.select(found, self._shape_ptr, dr.zeros(mi.ShapePtr))
+        return pi
+
+    def ray_test(self, ray, active=True):
+        return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
+
+    def compute_surface_interaction(self, ray, pi, ray_flags=0, recursion_depth=0,
+                                    active=True):
+        """Surface interaction at the preliminary hit ``pi``; normals face lower values."""
+        active = mi.Bool(active) & pi.is_valid()
+        o, d = self._grid_ray(ray)
+        p_grid = dr.fma(d, pi.t, o)
+        nx, ny, _ = self.volume.shape_xyz
+        idx = pi.prim_index
+        cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
+        u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
+
+        if self.normals == "grid":
+            g = self._corner_gradients(cell, active)
+            grad = interpolated_gradient(g, u)
+        else:
+            grad = exact_gradient(self._grid.corners(cell, self._iso, active), u)
+        n = dr.normalize(self._grid_to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
+        # A vanishing gradient (flat cell) has no direction: face the ray instead
+        n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))
+
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.t = dr.select(active, pi.t, dr.inf)
+        si.p = ray(pi.t)
+        si.n = mi.Normal3f(n)
+        si.sh_frame = mi.Frame3f(si.n)
+        si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t
+        si.uv = mi.Point2f(u.x, u.y)
+        si.wi = si.to_local(-ray.d)
+        si.shape = pi.shape
+        si.prim_index = pi.prim_index
+        si.time = ray.time
+        si.wavelengths = ray.wavelengths
+        return si
+
+    def _corner_gradients(self, cell, active):
+        nx, ny, _ = self.volume.shape_xyz
+        base = self._grid.node_index(cell)
+        return [[dr.gather(mi.Float, self._grid.gradients,
+                           3 * (base + (i + nx * (j + ny * k))) + a, active)
+                 for a in range(3)] for i, j, k in CORNERS]
+
+    def __repr__(self):
+        return (f"IsoSurface[iso={self.iso}, method={self.method}, normals={self.normals}, "
+                f"traversal={self.traversal}, brick={self.brick}, {self.volume}]")
+
+
+class IsoSurfaceStandIn(mi.Mesh):
+    """Native stand-in for an :class:`IsoSurface` in Mitsuba 3.9.1 scenes.
+
+    A mesh with one degenerate triangle along the iso-surface's bounding-box diagonal:
+    it gives the scene the right bounds and carries the BSDF, but Embree never hits a
+    zero-area triangle. Integrators of this project find it in ``scene.shapes()`` and
+    use :attr:`isosurface` to intersect the real surface.
+    """
+
+    def __init__(self, props):
+        self.isosurface = IsoSurface(props)
+        mesh_props = mi.Properties()
+        for key in props.keys():            # pass the BSDF on, mark everything read
+            value = props[key]
+            if isinstance(value, mi.BSDF):
+                mesh_props["bsdf"] = value
+        name = props.id() if props.id() else "isosurface"
+        super().__init__(name, 3, 1, mesh_props)
+        bb = self.isosurface.bbox()
+        params = mi.traverse(self)
+        params["vertex_positions"] = mi.Float(np.array(
+            [bb.min, 0.5 * (bb.min + bb.max), bb.max], dtype=np.float32).ravel())
+        params["faces"] = mi.UInt32([0, 1, 2])
+        params.update()
+        self.isosurface.bind(self)
+
+    def __repr__(self):
+        return f"IsoSurfaceStandIn[{self.isosurface}]"
+
+
+mi.register_shape("isosurface", lambda props: IsoSurfaceStandIn(props))

@@ -1,0 +1,146 @@
+"""Amanatides–Woo 3D-DDA over cells, with min-max macrocells skipped whole.
+
+One symbolic Dr.Jit loop walks every ray through the grid. Each iteration looks at the
+box that contains the current cell: the cell itself when its brick may contain the
+iso-value, else the whole brick. An occupied cell gets the per-cell bracket test; an
+empty brick is stepped over in one go. Both cases share one exit computation, so the
+loop body is a single straight-line path (no divergent branches for SIMD lanes).
+
+Grid space: node (i, j, k) at point (i, j, k); cell (i, j, k) spans [i, i+1] x ... .
+The loop works on the ray ``o + s d`` re-based at its entry into the grid (``s = 0``),
+and reports the first cell whose bracket test succeeds, with the bracket in that cell's
+local parameter ``sigma = s - s_cell``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+
+from ..cell.cubic import cubic_coefficients
+
+# Corner offsets in the order c[i + 2j + 4k]
+CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
+
+
+@dataclass
+class GridBuffers:
+    """Dr.Jit-side data of one grid, as the traversal and the cell tests read it.
+
+    ``values`` are the node samples, flat in (Z, Y, X) order; ``mins``/``maxs`` the
+    brick bounds, flat in (Mz, My, Mx) order. Only what the chosen methods need is set.
+    """
+    values: mi.Float
+    shape_xyz: tuple          # nodes along X, Y, Z
+    brick: int                # cells per brick edge (power of two); 0 = no bricks
+    mins: mi.Float = None
+    maxs: mi.Float = None
+    bricks_xyz: tuple = (1, 1, 1)
+    gradients: mi.Float = None   # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
+
+    def node_index(self, idx):
+        nx, ny, _ = self.shape_xyz
+        return mi.UInt32(idx.x) + nx * (mi.UInt32(idx.y) + ny * mi.UInt32(idx.z))
+
+    def box(self, idx, iso, active):
+        """The box the traversal looks at for cell ``idx``: ``(occupied, lo, size)``.
+        That is the cell itself where its brick may hold the iso-value, else the brick."""
+        if self.brick <= 1:
+            return mi.Bool(True), idx, mi.Int32(1)
+        shift = self.brick.bit_length() - 1
+        bx, by, _ = self.bricks_xyz
+        m = idx >> shift
+        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+        occupied = ((dr.gather(mi.Float, self.mins, b, active) <= iso) &
+                    (dr.gather(mi.Float, self.maxs, b, active) >= iso))
+        return (occupied, dr.select(occupied, idx, m << shift),
+                dr.select(occupied, 1, self.brick))
+
+    def corners(self, idx, iso, active):
+        """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
+        nx, ny, _ = self.shape_xyz
+        base = self.node_index(idx)
+        return [dr.gather(mi.Float, self.values, base + (i + nx * (j + ny * k)), active) - iso
+                for i, j, k in CORNERS]
+
+
+@dataclass
+class Hit:
+    """First bracketed cell of each ray (valid where ``found``)."""
+    found: mi.Bool
+    cell: mi.Vector3i      # cell index (X, Y, Z)
+    s_cell: mi.Float       # ray parameter (from the grid entry) where it enters the cell
+    lo: mi.Float           # bracket in the cell's local parameter
+    hi: mi.Float
+    DRJIT_STRUCT = {"found": mi.Bool, "cell": mi.Vector3i, "s_cell": mi.Float,
+                    "lo": mi.Float, "hi": mi.Float}
+
+
+def local_origin(o, d, s_cell, cell):
+    """The ray point at ``s_cell`` in the local coordinates of ``cell`` ([0, 1]^3)."""
+    return mi.Vector3f(dr.fma(d, s_cell, o) - mi.Vector3f(cell))
+
+
+def entry_cell(o, d, cells):
+    """The cell that contains the ray just after its entry point ``o``: a coordinate
+    exactly on a cell boundary belongs to the cell the ray is heading into."""
+    f = dr.floor(o)
+    idx = mi.Vector3i(f)
+    idx = dr.select((d < 0) & (o == f), idx - 1, idx)
+    return dr.clip(idx, 0, mi.Vector3i(cells) - 1)
+
+
+@dr.syntax
+def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
+    """Walk rays ``o + s d`` (grid space, ``s`` in ``[0, s_end]``, ``o`` inside the grid)
+    and return the first cell where ``bracket`` finds a root of the iso-surface."""
+    cells = [n - 1 for n in grid.shape_xyz]
+    n_cells = mi.Vector3i(*cells)
+    pos = d > 0
+    inv_d = dr.rcp(d)
+
+    # ------------------------- Loop state -------------------------
+    idx = entry_cell(o, d, cells)         # current cell
+    s = mi.Float(0)                       # ray parameter where it enters `idx`
+    found = mi.Bool(False)                # a bracket was found in `idx`
+    lo = mi.Float(0)                      # bracket, local to the cell
+    hi = mi.Float(0)
+    active = mi.Bool(active)
+
+    while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
+        # ---- Which box to look at: the cell, or its whole brick if that is empty
+        occupied, box_lo, box_size = grid.box(idx, iso, active)
+
+        # ---- Where the ray leaves the box
+        bound = mi.Vector3f(box_lo + dr.select(pos, box_size, 0))
+        t_axis = dr.select(d == 0, dr.inf, (bound - o) * inv_d)
+        s_next = dr.minimum(dr.min(t_axis), s_end)
+
+        # ---- Cell test: bracket the first root of the cell's cubic on [s, s_next]
+        test = active & occupied
+        c = grid.corners(idx, iso, test)
+        k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
+        hit, b_lo, b_hi = bracket(k, mi.Float(0), dr.maximum(s_next - s, 0))
+        hit &= test
+        found |= hit
+        lo = dr.select(hit, b_lo, lo)
+        hi = dr.select(hit, b_hi, hi)
+
+        # ---- Advance to the neighbouring cell (or brick) across the exit face
+        exit_x = (t_axis.x <= t_axis.y) & (t_axis.x <= t_axis.z)
+        exit_y = ~exit_x & (t_axis.y <= t_axis.z)
+        exit_z = ~exit_x & ~exit_y
+        beyond = dr.select(pos, box_lo + box_size, box_lo - 1)
+        inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s_next, o))),
+                         box_lo, box_lo + box_size - 1)
+        stay = dr.select(occupied, idx, inside)
+        nxt = mi.Vector3i(dr.select(exit_x, beyond.x, stay.x),
+                          dr.select(exit_y, beyond.y, stay.y),
+                          dr.select(exit_z, beyond.z, stay.z))
+        idx = dr.select(hit, idx, nxt)
+        s = dr.select(hit, s, s_next)
+        active &= ~hit & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))
+
+    return Hit(found, idx, s, lo, hi)
