@@ -148,13 +148,16 @@ class IsoSurface:
 
         # ---- Placement: grid space -> object space (spacing) -> world (to_world)
         to_world = _get(props, "to_world")
-        to_world = (mi.ScalarTransform4f() if to_world is None else
-                    mi.ScalarTransform4f(np.array(to_world.matrix, dtype=np.float32)))
-        self._grid_to_world_s = to_world @ mi.ScalarTransform4f().scale(
-            mi.ScalarVector3f(self.volume.spacing))
-        # Opaque, so that moving the shape does not bake constants into the kernel
-        self._to_grid = mi.Transform4f(self._grid_to_world_s.inverse())
-        self._grid_to_world = mi.Transform4f(self._grid_to_world_s)
+        to_world = (mi.ScalarTransform4d() if to_world is None else
+                    mi.ScalarTransform4d(np.array(to_world.matrix, dtype=np.float64)))
+        self._grid_to_world_s = to_world @ mi.ScalarTransform4d().scale(
+            mi.ScalarVector3d(self.volume.spacing))
+        # Opaque, so that moving the shape does not bake constants into the kernel. The
+        # ray setup runs in float64: a camera ~200 cells away would otherwise lose
+        # ~1e-5 cells to rounding before the traversal even starts.
+        self._to_grid = mi.Transform4d(self._grid_to_world_s.inverse())
+        self._grid_to_world = mi.Transform4f(
+            np.array(self._grid_to_world_s.matrix, dtype=np.float32))
         dr.make_opaque(self._to_grid, self._grid_to_world)
 
         self._grid = self._build_grid()
@@ -196,42 +199,49 @@ class IsoSurface:
     def bbox(self) -> mi.ScalarBoundingBox3f:
         bb = mi.ScalarBoundingBox3f()
         for corner in CORNERS:
-            bb.expand(self._grid_to_world_s @ mi.ScalarPoint3f(
-                [c * (n - 1) for c, n in zip(corner, self.volume.shape_xyz)]))
+            p = self._grid_to_world_s @ mi.ScalarPoint3d(
+                [c * (n - 1) for c, n in zip(corner, self.volume.shape_xyz)])
+            bb.expand(mi.ScalarPoint3f(p))
         return bb
 
     def primitive_count(self) -> int:
         return 1
 
     def _grid_ray(self, ray):
-        """The ray in grid space; same parameter t as in world space."""
-        return self._to_grid @ ray.o, self._to_grid @ ray.d
+        """The ray in grid space, in float64; same parameter t as in world space."""
+        return self._to_grid @ mi.Point3d(ray.o), self._to_grid @ mi.Vector3d(ray.d)
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
         """First hit along ``ray`` within ``[0, ray.maxt]`` (``t = inf`` where none)."""
-        o, d = self._grid_ray(ray)
+        o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
-        # ---- Clip the ray to the grid box [0, n-1]^3
-        hi = mi.Vector3f([n - 1 for n in self.volume.shape_xyz])
-        inv_d = dr.rcp(d)
-        t0, t1 = (0 - o) * inv_d, (hi - o) * inv_d
-        inside = (o >= 0) & (o <= hi)
-        t_min = dr.select(d == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
-        t_max = dr.select(d == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
+        # ---- Clip the ray to the grid box [0, n-1]^3 (float64, once per ray)
+        hi = mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
+        inv_d = dr.rcp(d64)
+        t0, t1 = (0 - o64) * inv_d, (hi - o64) * inv_d
+        inside = (o64 >= 0) & (o64 <= hi)
+        t_min = dr.select(d64 == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
+        t_max = dr.select(d64 == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
         t_near = dr.maximum(dr.max(t_min), 0)
-        t_far = dr.minimum(dr.min(t_max), ray.maxt)
+        t_far = dr.minimum(dr.min(t_max), mi.Float64(ray.maxt))
         active &= t_near <= t_far
 
-        # ---- Traverse, bracketing the first root inside the loop ...
-        o_e = dr.fma(d, t_near, o)
-        hit = first_cell(self._grid, o_e, d, t_far - t_near, self._iso, self._bracket, active)
+        # ---- Traverse in float32 from the entry point, bracketing the first root ...
+        o_e64 = dr.fma(d64, t_near, o64)
+        o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
+        hit = first_cell(self._grid, o_e, d, mi.Float(t_far - t_near), self._iso,
+                         self._bracket, active)
 
-        # ---- ... and refine it once per ray afterwards
+        # ---- ... and refine it once per ray, on the cubic of a float64-exact origin
         c = self._grid.corners(hit.cell, self._iso, hit.found)
-        k = cubic_coefficients(c, local_origin(o_e, d, hit.s_cell, hit.cell), d)
-        sigma = self._refine(k, hit.lo, hit.hi)
-        t = t_near + (hit.s_cell + sigma)
+        s_cell = mi.Float64(hit.s_cell)
+        origin = mi.Vector3f(dr.fma(d64, s_cell, o_e64) - mi.Vector3d(hit.cell))
+        k = cubic_coefficients(c, origin, d)
+        # The loop's float32 origin is off by ~1e-6 cells: widen its bracket a little
+        margin = 1e-4 * dr.rcp(dr.norm(d))
+        sigma = self._refine(k, hit.lo - margin, hit.hi + margin)
+        t = mi.Float(t_near + (s_cell + mi.Float64(sigma)))
         found = hit.found & (t <= ray.maxt)
 
         pi = dr.zeros(mi.PreliminaryIntersection3f)
@@ -249,7 +259,7 @@ class IsoSurface:
         """Surface interaction at the preliminary hit ``pi``; normals face lower values."""
         active = mi.Bool(active) & pi.is_valid()
         o, d = self._grid_ray(ray)
-        p_grid = dr.fma(d, pi.t, o)
+        p_grid = mi.Vector3f(dr.fma(d, mi.Float64(pi.t), o))
         nx, ny, _ = self.volume.shape_xyz
         idx = pi.prim_index
         cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))

@@ -70,8 +70,9 @@ def refine(k, lo, hi, iterations: int = 6):
     one-sided convergence; this reaches float32 accuracy in about 4 steps. ``iterations``
     is unrolled into the kernel (a small fixed count).
     """
-    f_lo = eval_cubic(k, lo)
-    rising = f_lo <= 0                      # orientation of the monotone bracket
+    # Orientation of the monotone bracket; from both ends, so that a bracket widened
+    # slightly past its end still orients correctly
+    rising = eval_cubic(k, hi) >= eval_cubic(k, lo)
     x = 0.5 * (lo + hi)
     for _ in range(iterations):
         fx = eval_cubic(k, x)
