@@ -33,8 +33,11 @@ directly (no triangle mesh in between).
      - ``dda`` (every cell) or ``macrocell`` (DDA that skips empty min-max bricks).
        (Default: ``macrocell``)
    * - brick
-     - integer
-     - Cells per brick edge for ``macrocell``, a power of two. (Default: 4)
+     - integer or string
+     - Cells per brick edge for ``macrocell``: a power of two, or a comma-separated list
+       of decreasing powers of two for nested levels (the traversal skips the coarsest
+       empty brick). (Default: ``"16,4"``, the fastest on BrainSmall in
+       ``scripts/bench_core.py``)
    * - to_world
      - transform
      - Object-to-world transform. Object space is the volume's own frame: node
@@ -80,13 +83,31 @@ from .cell.cubic import cubic_coefficients
 from .cell.normals import exact_gradient, interpolated_gradient, vertex_gradients
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, GridBuffers, first_cell, local_origin
+from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, local_origin
 from .traversal.macrocell import brick_minmax
 from .volume import Volume, read_volume
 
 TRAVERSALS = ("macrocell", "dda")
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
               "brick", "to_world")
+
+
+DEFAULT_BRICKS = "16,4"
+
+
+def _parse_bricks(value) -> tuple:
+    """Brick sizes, coarsest first, from an int or a comma-separated string ("8,2")."""
+    try:
+        sizes = tuple(int(v) for v in str(value).split(","))
+    except ValueError:
+        sizes = ()
+    ok = sizes and all(b >= 2 and not b & (b - 1) for b in sizes) and \
+        all(a > b for a, b in zip(sizes, sizes[1:]))
+    if not ok:
+        raise ParameterError(
+            f'isosurface: brick must be a power of two >= 2, or decreasing powers of two '
+            f'separated by commas (e.g. "8,2"), got "{value}"')
+    return sizes
 
 
 def _get(props, name, default=None):
@@ -136,10 +157,9 @@ class IsoSurface:
         self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
         self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),
                                       TRAVERSALS)
-        brick = int(_get(props, "brick", 4))
-        if brick < 2 or brick & (brick - 1):
-            raise ParameterError(f"isosurface: brick must be a power of two >= 2, got {brick}")
-        self.brick = brick if self.traversal == "macrocell" else 1
+        self.bricks = _parse_bricks(_get(props, "brick", DEFAULT_BRICKS))
+        if self.traversal == "dda":
+            self.bricks = ()
 
         lo, hi = self.volume.value_range
         iso = _get(props, "iso")
@@ -170,14 +190,14 @@ class IsoSurface:
         v = self.volume.data
         # A Dr.Jit-owned copy: arrays mapped straight from numpy get scalar gathers
         values = dr.copy(mi.Float(v.ravel()))
-        grid = GridBuffers(values=values, shape_xyz=self.volume.shape_xyz, brick=self.brick)
-        if self.brick > 1:
-            mins, maxs = brick_minmax(v, self.brick)
-            grid.mins, grid.maxs = dr.copy(mi.Float(mins.ravel())), dr.copy(mi.Float(maxs.ravel()))
-            grid.bricks_xyz = mins.shape[::-1]
+        grid = GridBuffers(values=values, shape_xyz=self.volume.shape_xyz)
+        for size in self.bricks:
+            mins, maxs = brick_minmax(v, size)
+            grid.levels.append(BrickLevel(size, dr.copy(mi.Float(mins.ravel())),
+                                          dr.copy(mi.Float(maxs.ravel())), mins.shape[::-1]))
         if self.normals == "grid":
             grid.gradients = dr.copy(mi.Float(vertex_gradients(v).ravel()))
-        dr.eval(grid.values, grid.mins, grid.maxs, grid.gradients)
+        dr.eval(grid.values, grid.gradients, [(l.mins, l.maxs) for l in grid.levels])
         return grid
 
     @property
@@ -297,7 +317,7 @@ class IsoSurface:
 
     def __repr__(self):
         return (f"IsoSurface[iso={self.iso}, method={self.method}, normals={self.normals}, "
-                f"traversal={self.traversal}, brick={self.brick}, {self.volume}]")
+                f"traversal={self.traversal}, bricks={self.bricks}, {self.volume}]")
 
 
 class IsoSurfaceStandIn(mi.Mesh):

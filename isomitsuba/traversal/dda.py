@@ -14,7 +14,7 @@ local parameter ``sigma = s - s_cell``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import drjit as dr
 import mitsuba as mi
@@ -26,18 +26,26 @@ CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
 
 
 @dataclass
+class BrickLevel:
+    """One level of min-max bricks: ``size`` cells per edge (a power of two), bounds
+    flat in (Mz, My, Mx) order over ``dims_xyz`` = (Mx, My, Mz) bricks."""
+    size: int
+    mins: mi.Float
+    maxs: mi.Float
+    dims_xyz: tuple
+
+
+@dataclass
 class GridBuffers:
     """Dr.Jit-side data of one grid, as the traversal and the cell tests read it.
 
-    ``values`` are the node samples, flat in (Z, Y, X) order; ``mins``/``maxs`` the
-    brick bounds, flat in (Mz, My, Mx) order. Only what the chosen methods need is set.
+    ``values`` are the node samples, flat in (Z, Y, X) order; ``levels`` the min-max
+    brick levels, coarsest first (none for a plain DDA). Only what the chosen methods
+    need is set.
     """
     values: mi.Float
-    shape_xyz: tuple          # nodes along X, Y, Z
-    brick: int                # cells per brick edge (power of two); 0 = no bricks
-    mins: mi.Float = None
-    maxs: mi.Float = None
-    bricks_xyz: tuple = (1, 1, 1)
+    shape_xyz: tuple             # nodes along X, Y, Z
+    levels: list = field(default_factory=list)
     gradients: mi.Float = None   # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
 
     def node_index(self, idx):
@@ -46,17 +54,20 @@ class GridBuffers:
 
     def box(self, idx, iso, active):
         """The box the traversal looks at for cell ``idx``: ``(occupied, lo, size)``.
-        That is the cell itself where its brick may hold the iso-value, else the brick."""
-        if self.brick <= 1:
-            return mi.Bool(True), idx, mi.Int32(1)
-        shift = self.brick.bit_length() - 1
-        bx, by, _ = self.bricks_xyz
-        m = idx >> shift
-        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-        occupied = ((dr.gather(mi.Float, self.mins, b, active) <= iso) &
-                    (dr.gather(mi.Float, self.maxs, b, active) >= iso))
-        return (occupied, dr.select(occupied, idx, m << shift),
-                dr.select(occupied, 1, self.brick))
+        That is the coarsest brick around ``idx`` that cannot hold the iso-value, or the
+        cell itself where every level may hold it."""
+        occupied, box_lo, box_size = mi.Bool(True), idx, mi.Int32(1)
+        for level in reversed(self.levels):          # fine to coarse: coarse wins
+            shift = level.size.bit_length() - 1
+            bx, by, _ = level.dims_xyz
+            m = idx >> shift
+            b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+            full = ((dr.gather(mi.Float, level.mins, b, active) <= iso) &
+                    (dr.gather(mi.Float, level.maxs, b, active) >= iso))
+            box_lo = dr.select(full, box_lo, m << shift)
+            box_size = dr.select(full, box_size, level.size)
+            occupied &= full
+        return occupied, box_lo, box_size
 
     def corners(self, idx, iso, active):
         """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
@@ -74,8 +85,9 @@ class Hit:
     s_cell: mi.Float       # ray parameter (from the grid entry) where it enters the cell
     lo: mi.Float           # bracket in the cell's local parameter
     hi: mi.Float
+    steps: mi.UInt32       # loop iterations (cells + skipped bricks) visited
     DRJIT_STRUCT = {"found": mi.Bool, "cell": mi.Vector3i, "s_cell": mi.Float,
-                    "lo": mi.Float, "hi": mi.Float}
+                    "lo": mi.Float, "hi": mi.Float, "steps": mi.UInt32}
 
 
 def local_origin(o, d, s_cell, cell):
@@ -107,6 +119,7 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
     found = mi.Bool(False)                # a bracket was found in `idx`
     lo = mi.Float(0)                      # bracket, local to the cell
     hi = mi.Float(0)
+    steps = mi.UInt32(0)                  # iterations, for statistics
     active = mi.Bool(active)
 
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
@@ -141,6 +154,7 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
                           dr.select(exit_z, beyond.z, stay.z))
         idx = dr.select(hit, idx, nxt)
         s = dr.select(hit, s, s_next)
+        steps += 1
         active &= ~hit & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))
 
-    return Hit(found, idx, s, lo, hi)
+    return Hit(found, idx, s, lo, hi, steps)
