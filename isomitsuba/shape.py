@@ -83,7 +83,7 @@ from .cell.cubic import cubic_coefficients
 from .cell.normals import exact_gradient, interpolated_gradient, vertex_gradients
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, local_origin
+from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather, local_origin
 from .traversal.macrocell import brick_minmax
 from .volume import Volume, read_volume
 
@@ -140,6 +140,15 @@ def _load_volume(props, spacing) -> Volume:
     return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
 
 
+def _buffer(array: np.ndarray):
+    """A flat float32 Dr.Jit buffer: a Dr.Jit-owned copy in JIT variants (arrays mapped
+    straight from numpy get scalar gathers), a dynamic array in scalar variants."""
+    flat = np.ascontiguousarray(array, dtype=np.float32).ravel()
+    if dr.is_jit_v(mi.Float):
+        return dr.copy(mi.Float(flat))
+    return dr.scalar.ArrayXf(flat)
+
+
 class IsoSurface:
     """Iso-surface of a volume, written to Mitsuba's Python-shape API (see module doc).
 
@@ -181,22 +190,21 @@ class IsoSurface:
         dr.make_opaque(self._to_grid, self._grid_to_world)
 
         self._grid = self._build_grid()
-        self._shape_ptr = dr.zeros(mi.ShapePtr)
+        # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
+        self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
+        self._shape_ptr = self._no_shape
         self._bracket, self._refine = METHODS[self.method]
 
     # ------------------------------------------------------------------ setup
     def _build_grid(self) -> GridBuffers:
         """Upload exactly the data the chosen methods read."""
         v = self.volume.data
-        # A Dr.Jit-owned copy: arrays mapped straight from numpy get scalar gathers
-        values = dr.copy(mi.Float(v.ravel()))
-        grid = GridBuffers(values=values, shape_xyz=self.volume.shape_xyz)
+        grid = GridBuffers(values=_buffer(v), shape_xyz=self.volume.shape_xyz)
         for size in self.bricks:
             mins, maxs = brick_minmax(v, size)
-            grid.levels.append(BrickLevel(size, dr.copy(mi.Float(mins.ravel())),
-                                          dr.copy(mi.Float(maxs.ravel())), mins.shape[::-1]))
+            grid.levels.append(BrickLevel(size, _buffer(mins), _buffer(maxs), mins.shape[::-1]))
         if self.normals == "grid":
-            grid.gradients = dr.copy(mi.Float(vertex_gradients(v).ravel()))
+            grid.gradients = _buffer(vertex_gradients(v))
         dr.eval(grid.values, grid.gradients, [(l.mins, l.maxs) for l in grid.levels])
         return grid
 
@@ -213,11 +221,13 @@ class IsoSurface:
 
     def bind(self, shape):
         """Report hits as belonging to ``shape`` (the native stand-in in 3.9.1)."""
-        self._shape_ptr = mi.ShapePtr(shape)
+        self._shape_ptr = mi.ShapePtr(shape) if dr.is_jit_v(mi.Float) else shape
 
     # --------------------------------------------------------- shape interface
-    def bbox(self) -> mi.ScalarBoundingBox3f:
-        bb = mi.ScalarBoundingBox3f()
+    def bbox(self):
+        """World-space bounds (a ``ScalarBoundingBox3f``)."""
+        # Scalar variants have no separate Scalar* bounding box type
+        bb = getattr(mi, "ScalarBoundingBox3f", mi.BoundingBox3f)()
         for corner in CORNERS:
             p = self._grid_to_world_s @ mi.ScalarPoint3d(
                 [c * (n - 1) for c, n in zip(corner, self.volume.shape_xyz)])
@@ -268,7 +278,10 @@ class IsoSurface:
         pi.valid = found
         pi.t = dr.select(found, t, dr.inf)
         pi.prim_index = dr.select(found, self._grid.node_index(hit.cell), 0)
-        pi.shape = dr.select(found, self._shape_ptr, dr.zeros(mi.ShapePtr))
+        if dr.is_jit_v(mi.Float):
+            pi.shape = dr.select(found, self._shape_ptr, self._no_shape)
+        elif found and self._shape_ptr is not None:
+            pi.shape = self._shape_ptr
         return pi
 
     def ray_test(self, ray, active=True):
@@ -311,8 +324,7 @@ class IsoSurface:
     def _corner_gradients(self, cell, active):
         nx, ny, _ = self.volume.shape_xyz
         base = self._grid.node_index(cell)
-        return [[dr.gather(mi.Float, self._grid.gradients,
-                           3 * (base + (i + nx * (j + ny * k))) + a, active)
+        return [[gather(self._grid.gradients, 3 * (base + (i + nx * (j + ny * k))) + a, active)
                  for a in range(3)] for i, j, k in CORNERS]
 
     def __repr__(self):
@@ -340,9 +352,10 @@ class IsoSurfaceStandIn(mi.Mesh):
         super().__init__(name, 3, 1, mesh_props)
         bb = self.isosurface.bbox()
         params = mi.traverse(self)
-        params["vertex_positions"] = mi.Float(np.array(
+        # Buffer types differ between JIT and scalar variants: reuse the mesh's own
+        params["vertex_positions"] = type(params["vertex_positions"])(np.array(
             [bb.min, 0.5 * (bb.min + bb.max), bb.max], dtype=np.float32).ravel())
-        params["faces"] = mi.UInt32([0, 1, 2])
+        params["faces"] = type(params["faces"])(np.array([0, 1, 2], dtype=np.uint32))
         params.update()
         self.isosurface.bind(self)
 

@@ -35,9 +35,10 @@ def _derivative_roots(k, s0, s1):
     disc = dr.fma(qb, qb, -4 * qa * c)
     # Numerically stable quadratic formula; q == 0 only when qb == disc == 0
     q = -0.5 * (qb + dr.copysign(dr.sqrt(dr.maximum(disc, 0)), qb))
-    r1 = q / qa          # inf/NaN when the derivative is linear (qa == 0): dropped below
-    r2 = c / q
-    r2 = dr.select(qa == 0, -c / qb, r2)
+    # rcp, not '/': inf/NaN (dropped below) instead of an exception in scalar variants
+    r1 = q * dr.rcp(qa)  # inf/NaN when the derivative is linear (qa == 0)
+    r2 = c * dr.rcp(q)
+    r2 = dr.select(qa == 0, -c * dr.rcp(qb), r2)
     valid = disc >= 0
     r1 = dr.select(valid & (r1 > s0) & (r1 < s1), r1, s1)
     r2 = dr.select(valid & (r2 > s0) & (r2 < s1), r2, s1)
@@ -79,7 +80,7 @@ def refine(k, lo, hi, iterations: int = 6):
         below = (fx <= 0) == rising         # root lies above x
         lo = dr.select(below, x, lo)
         hi = dr.select(below, hi, x)
-        xn = x - fx / eval_cubic_deriv(k, x)
+        xn = x - fx * dr.rcp(eval_cubic_deriv(k, x))
         xn = dr.select((xn >= lo) & (xn <= hi), xn, 0.5 * (lo + hi))
         x = dr.select(fx == 0, x, xn)       # an exact root stays put
     return x

@@ -25,6 +25,14 @@ from ..cell.cubic import cubic_coefficients
 CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
 
 
+def gather(source, index, active):
+    """``dr.gather`` of one float per lane; in scalar variants (one ray at a time) a
+    plain indexed read, as Dr.Jit has no scalar gather into a Python float."""
+    if dr.is_jit_v(mi.Float):
+        return dr.gather(mi.Float, source, index, active)
+    return source[index] if active else 0.0
+
+
 @dataclass
 class BrickLevel:
     """One level of min-max bricks: ``size`` cells per edge (a power of two), bounds
@@ -62,8 +70,8 @@ class GridBuffers:
             bx, by, _ = level.dims_xyz
             m = idx >> shift
             b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-            full = ((dr.gather(mi.Float, level.mins, b, active) <= iso) &
-                    (dr.gather(mi.Float, level.maxs, b, active) >= iso))
+            full = ((gather(level.mins, b, active) <= iso) &
+                    (gather(level.maxs, b, active) >= iso))
             box_lo = dr.select(full, box_lo, m << shift)
             box_size = dr.select(full, box_size, level.size)
             occupied &= full
@@ -73,7 +81,7 @@ class GridBuffers:
         """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
         nx, ny, _ = self.shape_xyz
         base = self.node_index(idx)
-        return [dr.gather(mi.Float, self.values, base + (i + nx * (j + ny * k)), active) - iso
+        return [gather(self.values, base + (i + nx * (j + ny * k)), active) - iso
                 for i, j, k in CORNERS]
 
 
@@ -143,8 +151,8 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
 
         # ---- Advance to the neighbouring cell (or brick) across the exit face
         exit_x = (t_axis.x <= t_axis.y) & (t_axis.x <= t_axis.z)
-        exit_y = ~exit_x & (t_axis.y <= t_axis.z)
-        exit_z = ~exit_x & ~exit_y
+        exit_y = (t_axis.y < t_axis.x) & (t_axis.y <= t_axis.z)   # ties: x, then y
+        exit_z = (t_axis.z < t_axis.x) & (t_axis.z < t_axis.y)
         beyond = dr.select(pos, box_lo + box_size, box_lo - 1)
         inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s_next, o))),
                          box_lo, box_lo + box_size - 1)
@@ -155,6 +163,6 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
         idx = dr.select(hit, idx, nxt)
         s = dr.select(hit, s, s_next)
         steps += 1
-        active &= ~hit & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))
+        active &= (hit == False) & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))  # noqa: E712
 
     return Hit(found, idx, s, lo, hi, steps)
