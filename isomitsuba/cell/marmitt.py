@@ -63,24 +63,36 @@ def bracket(k, s0, s1, f0=None, f1=None):
     return hit_a | hit_b | hit_c, lo, hi
 
 
-def refine(k, lo, hi, iterations: int = 6):
+def refine(k, lo, hi, iterations: int = 8):
     """Root of the cubic ``k`` inside the monotone bracket ``[lo, hi]``.
 
-    Safeguarded Newton: each step keeps an inclusive bracket and falls back to bisection
-    when the Newton step leaves it, so it cannot diverge. Plain regula falsi stalls on
-    one-sided convergence; this reaches float32 accuracy in about 4 steps. ``iterations``
-    is unrolled into the kernel (a small fixed count).
+    Safeguarded Newton: every step shrinks an inclusive bracket, and a Newton step that
+    leaves it is replaced by the bracket's secant point (then by bisection), so it
+    cannot diverge. The secant fallback matters when the root sits at a bracket end of
+    a convex piece: there Newton from the inside overshoots every time, and bisection
+    alone would gain only one bit per step. Plain regula falsi stalls on one-sided
+    convergence; the mix reaches float32 accuracy in a few steps. ``iterations`` is
+    unrolled into the kernel (a small fixed count).
     """
+    f_lo, f_hi = eval_cubic(k, lo), eval_cubic(k, hi)
     # Orientation of the monotone bracket; from both ends, so that a bracket widened
     # slightly past its end still orients correctly
-    rising = eval_cubic(k, hi) >= eval_cubic(k, lo)
-    x = 0.5 * (lo + hi)
+    rising = f_hi >= f_lo
+
+    def inside(v):
+        return (v >= lo) & (v <= hi)
+
+    def secant():
+        return dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
+
+    x = dr.select(inside(secant()), secant(), 0.5 * (lo + hi))
     for _ in range(iterations):
         fx = eval_cubic(k, x)
-        below = (fx <= 0) == rising         # root lies above x
-        lo = dr.select(below, x, lo)
-        hi = dr.select(below, hi, x)
+        below = (fx <= 0) == rising         # the root lies above x
+        lo, f_lo = dr.select(below, x, lo), dr.select(below, fx, f_lo)
+        hi, f_hi = dr.select(below, hi, x), dr.select(below, f_hi, fx)
         xn = x - fx * dr.rcp(eval_cubic_deriv(k, x))
-        xn = dr.select((xn >= lo) & (xn <= hi), xn, 0.5 * (lo + hi))
+        xs = secant()
+        xn = dr.select(inside(xn), xn, dr.select(inside(xs), xs, 0.5 * (lo + hi)))
         x = dr.select(fx == 0, x, xn)       # an exact root stays put
     return x
