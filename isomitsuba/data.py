@@ -31,7 +31,7 @@ def resolve_data_file(filename: str) -> str:
     tried = []
     try:
         import mitsuba as mi
-        resolved = Path(str(mi.Thread.thread().file_resolver().resolve(str(path))))
+        resolved = Path(str(mi.file_resolver().resolve(str(path))))
         if resolved.exists():
             return str(resolved)
         tried.append("the Mitsuba file resolver")

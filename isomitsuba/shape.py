@@ -41,7 +41,8 @@ directly (no triangle mesh in between).
    * - to_world
      - transform
      - Object-to-world transform. Object space is the volume's own frame: node
-       (i, j, k) at ``(i, j, k) * spacing``. (Default: identity)
+       (i, j, k) at ``origin + (i, j, k) * spacing``, ``origin`` from the file (e.g. a
+       ``.vol`` bounding box), else 0. (Default: identity)
    * - (bsdf)
      - BSDF
      - The surface's BSDF. (Default: ``diffuse``)
@@ -114,7 +115,7 @@ def _get(props, name, default=None):
     """Read one property from a ``mi.Properties`` or a plain dict."""
     if isinstance(props, dict):
         return props.get(name, default)
-    return props[name] if props.has_property(name) else default
+    return props[name] if name in props else default
 
 
 def _check_unknown(props):
@@ -179,7 +180,8 @@ class IsoSurface:
         to_world = _get(props, "to_world")
         to_world = (mi.ScalarTransform4d() if to_world is None else
                     mi.ScalarTransform4d(np.array(to_world.matrix, dtype=np.float64)))
-        self._grid_to_world_s = to_world @ mi.ScalarTransform4d().scale(
+        self._grid_to_world_s = to_world @ mi.ScalarTransform4d().translate(
+            mi.ScalarVector3d(self.volume.origin)) @ mi.ScalarTransform4d().scale(
             mi.ScalarVector3d(self.volume.spacing))
         # Opaque, so that moving the shape does not bake constants into the kernel. The
         # ray setup runs in float64: a camera ~200 cells away would otherwise lose
@@ -350,6 +352,8 @@ class IsoSurfaceStandIn(mi.Mesh):
                 mesh_props["bsdf"] = value
         name = props.id() if props.id() else "isosurface"
         super().__init__(name, 3, 1, mesh_props)
+        if props.id():
+            self.set_id(props.id())         # so mi.traverse names it like the XML id
         bb = self.isosurface.bbox()
         params = mi.traverse(self)
         # Buffer types differ between JIT and scalar variants: reuse the mesh's own

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import drjit as dr
 import mitsuba as mi
 
-from ..cell.cubic import cubic_coefficients
+from ..cell.cubic import cubic_coefficients, eval_cubic
 
 # Corner offsets in the order c[i + 2j + 4k]
 CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
@@ -128,6 +128,8 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
     lo = mi.Float(0)                      # bracket, local to the cell
     hi = mi.Float(0)
     steps = mi.UInt32(0)                  # iterations, for statistics
+    f_in = mi.Float(0)                    # field at the entry of `idx`, from the previous cell
+    carried = mi.Bool(False)              # f_in is valid (the previous box was a tested cell)
     active = mi.Bool(active)
 
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
@@ -143,7 +145,13 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
         test = active & occupied
         c = grid.corners(idx, iso, test)
         k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
-        hit, b_lo, b_hi = bracket(k, mi.Float(0), dr.maximum(s_next - s, 0))
+        s1 = dr.maximum(s_next - s, 0)
+        # Two cells evaluate their shared face point with different rounding; taking
+        # the entry value from the previous cell keeps the signs along the ray
+        # consistent, so a root on (or within rounding of) a face is never lost
+        f0 = dr.select(carried, f_in, eval_cubic(k, mi.Float(0)))
+        f1 = eval_cubic(k, s1)
+        hit, b_lo, b_hi = bracket(k, mi.Float(0), s1, f0, f1)
         hit &= test
         found |= hit
         lo = dr.select(hit, b_lo, lo)
@@ -155,13 +163,14 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
         exit_z = (t_axis.z < t_axis.x) & (t_axis.z < t_axis.y)
         beyond = dr.select(pos, box_lo + box_size, box_lo - 1)
         inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s_next, o))),
-                         box_lo, box_lo + box_size - 1)
+                         box_lo, dr.minimum(box_lo + box_size, n_cells) - 1)
         stay = dr.select(occupied, idx, inside)
         nxt = mi.Vector3i(dr.select(exit_x, beyond.x, stay.x),
                           dr.select(exit_y, beyond.y, stay.y),
                           dr.select(exit_z, beyond.z, stay.z))
         idx = dr.select(hit, idx, nxt)
         s = dr.select(hit, s, s_next)
+        f_in, carried = f1, occupied
         steps += 1
         active &= (hit == False) & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))  # noqa: E712
 
