@@ -30,14 +30,14 @@ directly (no triangle mesh in between).
        differences at vertices, trilinearly interpolated). (Default: ``exact``)
    * - traversal
      - string
-     - ``dda`` (every cell) or ``macrocell`` (DDA that skips empty min-max bricks).
+     - ``dda`` (every cell) or ``macrocell`` (DDA that leaps over empty min-max
+       bricks).
        (Default: ``macrocell``)
    * - brick
-     - integer or string
-     - Cells per brick edge for ``macrocell``: a power of two, or a comma-separated list
-       of decreasing powers of two for nested levels (the traversal skips the coarsest
-       empty brick). (Default: ``"16,4"``, the fastest on BrainSmall in
-       ``scripts/bench_core.py``)
+     - integer
+     - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
+       cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
+       (Default: 2, the fastest on BrainSmall in ``scripts/bench_core.py``)
    * - to_world
      - transform
      - Object-to-world transform. Object space is the volume's own frame: node
@@ -84,8 +84,8 @@ from .cell.cubic import cubic_coefficients
 from .cell.normals import exact_gradient, interpolated_gradient, vertex_gradients
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather, local_origin
-from .traversal.macrocell import brick_minmax
+from .traversal.dda import CORNERS, GridBuffers, first_cell, gather, local_origin
+from .traversal.macrocell import brick_minmax, empty_distance
 from .volume import Volume, read_volume
 
 TRAVERSALS = ("macrocell", "dda")
@@ -93,22 +93,18 @@ PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traver
               "brick", "to_world")
 
 
-DEFAULT_BRICKS = "16,4"
+DEFAULT_BRICK = 2
 
 
-def _parse_bricks(value) -> tuple:
-    """Brick sizes, coarsest first, from an int or a comma-separated string ("8,2")."""
+def _parse_brick(value) -> int:
+    """Cells per brick edge: a power of two >= 2."""
     try:
-        sizes = tuple(int(v) for v in str(value).split(","))
-    except ValueError:
-        sizes = ()
-    ok = sizes and all(b >= 2 and not b & (b - 1) for b in sizes) and \
-        all(a > b for a, b in zip(sizes, sizes[1:]))
-    if not ok:
-        raise ParameterError(
-            f'isosurface: brick must be a power of two >= 2, or decreasing powers of two '
-            f'separated by commas (e.g. "8,2"), got "{value}"')
-    return sizes
+        brick = int(value)
+    except (TypeError, ValueError):
+        brick = 0
+    if brick < 2 or brick & (brick - 1) or str(value).strip() != str(brick):
+        raise ParameterError(f'isosurface: brick must be a power of two >= 2, got "{value}"')
+    return brick
 
 
 def _get(props, name, default=None):
@@ -167,14 +163,11 @@ class IsoSurface:
         self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
         self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),
                                       TRAVERSALS)
-        self.bricks = _parse_bricks(_get(props, "brick", DEFAULT_BRICKS))
-        if self.traversal == "dda":
-            self.bricks = ()
-
+        brick = _parse_brick(_get(props, "brick", DEFAULT_BRICK))
+        self.brick = brick if self.traversal == "macrocell" else 0
         lo, hi = self.volume.value_range
-        iso = _get(props, "iso")
-        self._iso = mi.Float(0)
-        self.set_iso(0.5 * (lo + hi) if iso is None else iso)
+        iso = self.volume.check_iso(0.5 * (lo + hi) if _get(props, "iso") is None
+                                    else _get(props, "iso"))
 
         # ---- Placement: grid space -> object space (spacing) -> world (to_world)
         to_world = _get(props, "to_world")
@@ -192,6 +185,7 @@ class IsoSurface:
         dr.make_opaque(self._to_grid, self._grid_to_world)
 
         self._grid = self._build_grid()
+        self.set_iso(iso)
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
         self._shape_ptr = self._no_shape
@@ -202,12 +196,14 @@ class IsoSurface:
         """Upload exactly the data the chosen methods read."""
         v = self.volume.data
         grid = GridBuffers(values=_buffer(v), shape_xyz=self.volume.shape_xyz)
-        for size in self.bricks:
-            mins, maxs = brick_minmax(v, size)
-            grid.levels.append(BrickLevel(size, _buffer(mins), _buffer(maxs), mins.shape[::-1]))
+        if self.brick:
+            # The min-max bricks stay on the CPU: the kernel reads only the distances
+            # derived from them per iso-value (set_iso)
+            self._brick_min, self._brick_max = brick_minmax(v, self.brick)
+            grid.brick, grid.bricks_xyz = self.brick, self._brick_min.shape[::-1]
         if self.normals == "grid":
             grid.gradients = _buffer(vertex_gradients(v))
-        dr.eval(grid.values, grid.gradients, [(l.mins, l.maxs) for l in grid.levels])
+        dr.eval(grid.values, grid.gradients)
         return grid
 
     @property
@@ -216,10 +212,18 @@ class IsoSurface:
         return self._iso_value
 
     def set_iso(self, iso: float):
-        """Change the iso-value. It is an opaque kernel input: nothing is rebuilt and no
-        kernel is recompiled (the min-max bricks are iso-independent)."""
+        """Change the iso-value (must lie strictly inside the data range).
+
+        The value is an opaque kernel input, so no kernel is recompiled. Only the
+        per-brick empty-space distances are rebuilt (milliseconds: numpy on the
+        iso-independent min-max bricks, one byte per brick uploaded).
+        """
         self._iso_value = self.volume.check_iso(iso)
         self._iso = dr.opaque(mi.Float, self._iso_value)
+        if self.brick:
+            dist = empty_distance(self._brick_min, self._brick_max, self._iso_value).ravel()
+            self._grid.distance = (dr.copy(mi.UInt8(dist)) if dr.is_jit_v(mi.Float)
+                                   else dist)
 
     def bind(self, shape):
         """Report hits as belonging to ``shape`` (the native stand-in in 3.9.1)."""
@@ -331,7 +335,7 @@ class IsoSurface:
 
     def __repr__(self):
         return (f"IsoSurface[iso={self.iso}, method={self.method}, normals={self.normals}, "
-                f"traversal={self.traversal}, bricks={self.bricks}, {self.volume}]")
+                f"traversal={self.traversal}, brick={self.brick}, {self.volume}]")
 
 
 class IsoSurfaceStandIn(mi.Mesh):

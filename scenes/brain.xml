@@ -22,7 +22,7 @@
     <default name="method" value="marmitt"/>
     <default name="normals" value="exact"/>
     <default name="traversal" value="macrocell"/>
-    <default name="brick" value="16,4"/>
+    <default name="brick" value="2"/>
     <default name="shading" value="phong"/>
     <default name="shadows" value="true"/>
 
@@ -62,7 +62,7 @@
         <string name="method" value="$method"/>
         <string name="normals" value="$normals"/>
         <string name="traversal" value="$traversal"/>
-        <string name="brick" value="$brick"/>
+        <integer name="brick" value="$brick"/>
         <transform name="to_world">
             <translate x="-63.5" y="-63.5" z="-41.5"/>
             <scale value="0.015748"/>

@@ -18,7 +18,7 @@ float64 reference, in cells (unit rays in a spacing-1 grid), 4000 random rays pe
 - Sphere (R = 20 cells, 64^3): the hit lies between radius R - 0.01249 and R - 0.0003
   (bound 1 / (4 (R - sqrt 3)) = 0.0137, see test06); exact normals within 1.92 deg of
   the radial direction, grid normals within 0.032 deg.
-- dda and macrocell (bricks 2, 4, 8, "16,4", "8,2", "8,4,2") give bit-identical t.
+- dda and macrocell (bricks 2 to 32) give bit-identical t.
 
 Regression tests for bugs found while writing this file: test03 (the stand-in lost its
 id), test08 (macrocell dropped rays in the upper boundary plane), test09 (holes where
@@ -133,7 +133,7 @@ def central_differences(v):
 
 
 TRAVERSALS = [("dda", 4), ("macrocell", 2), ("macrocell", 4), ("macrocell", 8),
-              ("macrocell", "16,4"), ("macrocell", "8,2")]
+              ("macrocell", 16)]
 
 
 # ------------------------------------------------------------------ Creation ------------
@@ -147,10 +147,10 @@ def test01_create_load_dict(mods):
     assert isinstance(s, shape.IsoSurfaceStandIn)
     iso = s.isosurface
     assert isinstance(iso, shape.IsoSurface)
-    # Defaults: middle of the range, marmitt, exact normals, macrocell, bricks 16 and 4
+    # Defaults: middle of the range, marmitt, exact normals, macrocell with 2^3 bricks
     assert iso.iso == pytest.approx(29.5)
-    assert (iso.method, iso.normals, iso.traversal, iso.bricks) == \
-        ("marmitt", "exact", "macrocell", (16, 4))
+    assert (iso.method, iso.normals, iso.traversal, iso.brick) == \
+        ("marmitt", "exact", "macrocell", 2)
     assert iso.volume.shape_xyz == (3, 4, 5)
     # Object extent (2*0.5, 3*1, 4*2) = (1, 3, 8); scaled (2, 9, 32); shifted by (1, 2, 3)
     for bb in (iso.bbox(), s.bbox()):
@@ -191,7 +191,7 @@ def test02_create_xml_nested_bsdf(mods, tmp_path):
         </scene>""")
     s = scene.shapes()[0]
     iso = s.isosurface
-    assert (iso.iso, iso.normals, iso.bricks) == (30.0, "grid", (8,))
+    assert (iso.iso, iso.normals, iso.brick) == (30.0, "grid", 8)
     assert iso.volume.spacing == (0.5, 1.0, 2.0)
     bb = s.bbox()
     assert np.allclose(np.array(bb.min), [1, 2, 3], atol=1e-5)
@@ -402,7 +402,7 @@ def test07_traversal_does_not_change_the_hit(mods, sphere_field, brain):
         base = trace(mi, shape.IsoSurface({"data": data, "iso": level, "traversal": "dda"}),
                      o, d)[0]
         assert np.isfinite(base).sum() > 500
-        for brick in (2, 4, 8, "16,4", "8,4,2"):
+        for brick in (2, 4, 8, 16, 32):
             t = trace(mi, shape.IsoSurface({"data": data, "iso": level,
                                             "traversal": "macrocell", "brick": brick}),
                       o, d)[0]
@@ -773,12 +773,11 @@ def test19_iso_outside_data_range(mods, level):
     assert iso.iso == 0.25
 
 
-@pytest.mark.parametrize("brick", [3, 6, 0, 1, -4, "4,8", "8,8", "8,3", "8,x", ""])
+@pytest.mark.parametrize("brick", [3, 6, 0, 1, -4, "4,8", "8x", "", 2.5])
 def test20_brick_not_a_power_of_two(mods, brick):
     mi, dr, shape = mods
     data, tensor = tiny(mi)
-    pattern = (r"brick must be a power of two >= 2, or decreasing powers of two separated "
-               rf'by commas \(e\.g\. "8,2"\), got "{brick}"')
+    pattern = rf'brick must be a power of two >= 2, got "{brick}"' 
     with pytest.raises(RuntimeError, match=pattern):
         load(mi, data=tensor, brick=brick)
     from isomitsuba.errors import ParameterError
@@ -786,13 +785,13 @@ def test20_brick_not_a_power_of_two(mods, brick):
         shape.IsoSurface({"data": data, "brick": brick})
 
 
-def test21_brick_levels_accepted(mods):
+def test21_brick_accepted(mods):
     mi, dr, shape = mods
     data, tensor = tiny(mi)
-    assert load(mi, data=tensor, brick=8).isosurface.bricks == (8,)
-    assert load(mi, data=tensor, brick="16,4,2").isosurface.bricks == (16, 4, 2)
+    assert load(mi, data=tensor, brick=8).isosurface.brick == 8
+    assert load(mi, data=tensor, brick="16").isosurface.brick == 16
     # 'dda' walks every cell: no bricks whatever 'brick' says
-    assert load(mi, data=tensor, traversal="dda", brick=8).isosurface.bricks == ()
+    assert load(mi, data=tensor, traversal="dda", brick=8).isosurface.brick == 0
 
 
 def test22_filename_and_data(mods, tmp_path):

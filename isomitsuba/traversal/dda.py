@@ -1,10 +1,16 @@
-"""Amanatides–Woo 3D-DDA over cells, with min-max macrocells skipped whole.
+"""Amanatides–Woo 3D-DDA over cells, leaping over empty space with min-max bricks.
 
-One symbolic Dr.Jit loop walks every ray through the grid. Each iteration looks at the
-box that contains the current cell: the cell itself when its brick may contain the
-iso-value, else the whole brick. An occupied cell gets the per-cell bracket test; an
-empty brick is stepped over in one go. Both cases share one exit computation, so the
-loop body is a single straight-line path (no divergent branches for SIMD lanes).
+One symbolic Dr.Jit loop walks every ray through the grid. Each iteration looks at a
+*box* around the current cell:
+
+- the cell itself, where its brick may hold the iso-value: it gets the per-cell bracket
+  test and the ray steps to the neighbouring cell;
+- else the largest cube of bricks around the current brick that is known to be empty
+  (its Chebyshev distance to the nearest brick that may hold the iso-value, see
+  :mod:`.macrocell`): the ray leaps to where it leaves that cube.
+
+Both cases share one exit computation, so the loop body is a single straight-line path
+(no divergent branches for SIMD lanes).
 
 Grid space: node (i, j, k) at point (i, j, k); cell (i, j, k) spans [i, i+1] x ... .
 The loop works on the ray ``o + s d`` re-based at its entry into the grid (``s = 0``),
@@ -14,7 +20,7 @@ local parameter ``sigma = s - s_cell``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -25,57 +31,58 @@ from ..cell.cubic import cubic_coefficients, eval_cubic
 CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
 
 
-def gather(source, index, active):
-    """``dr.gather`` of one float per lane; in scalar variants (one ray at a time) a
-    plain indexed read, as Dr.Jit has no scalar gather into a Python float."""
+def gather(source, index, active, dtype=None):
+    """``dr.gather`` of one value per lane (``mi.Float`` unless ``dtype``); in scalar
+    variants (one ray at a time) a plain indexed read, as Dr.Jit has no scalar gather
+    into a Python number."""
     if dr.is_jit_v(mi.Float):
-        return dr.gather(mi.Float, source, index, active)
-    return source[index] if active else 0.0
-
-
-@dataclass
-class BrickLevel:
-    """One level of min-max bricks: ``size`` cells per edge (a power of two), bounds
-    flat in (Mz, My, Mx) order over ``dims_xyz`` = (Mx, My, Mz) bricks."""
-    size: int
-    mins: mi.Float
-    maxs: mi.Float
-    dims_xyz: tuple
+        return dr.gather(mi.Float if dtype is None else dtype, source, index, active)
+    return source[index] if active else 0
 
 
 @dataclass
 class GridBuffers:
     """Dr.Jit-side data of one grid, as the traversal and the cell tests read it.
 
-    ``values`` are the node samples, flat in (Z, Y, X) order; ``levels`` the min-max
-    brick levels, coarsest first (none for a plain DDA). Only what the chosen methods
-    need is set.
+    ``values`` are the node samples, flat in (Z, Y, X) order. ``distance`` holds, per
+    brick of ``brick``^3 cells (flat in (Mz, My, Mx) order over ``bricks_xyz`` =
+    (Mx, My, Mz)), the Chebyshev distance in bricks to the nearest brick that may hold
+    the iso-value (0: this one may); it is rebuilt when the iso-value changes. Only what
+    the chosen methods need is set (no bricks for a plain DDA, no gradients unless
+    ``grid`` normals).
+
+    Every field is a dataclass field: Dr.Jit rebuilds dataclasses from their fields
+    when it traces a loop, and would drop anything else.
     """
-    values: mi.Float
+    values: object
     shape_xyz: tuple             # nodes along X, Y, Z
-    levels: list = field(default_factory=list)
-    gradients: mi.Float = None   # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
+    brick: int = 0               # cells per brick edge (power of two); 0: no bricks
+    distance: object = None
+    bricks_xyz: tuple = (1, 1, 1)
+    gradients: object = None     # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
 
     def node_index(self, idx):
         nx, ny, _ = self.shape_xyz
         return mi.UInt32(idx.x) + nx * (mi.UInt32(idx.y) + ny * mi.UInt32(idx.z))
 
-    def box(self, idx, iso, active):
-        """The box the traversal looks at for cell ``idx``: ``(occupied, lo, size)``.
-        That is the coarsest brick around ``idx`` that cannot hold the iso-value, or the
-        cell itself where every level may hold it."""
-        occupied, box_lo, box_size = mi.Bool(True), idx, mi.Int32(1)
-        for level in reversed(self.levels):          # fine to coarse: coarse wins
-            shift = level.size.bit_length() - 1
-            bx, by, _ = level.dims_xyz
-            m = idx >> shift
-            b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-            full = ((gather(level.mins, b, active) <= iso) &
-                    (gather(level.maxs, b, active) >= iso))
-            box_lo = dr.select(full, box_lo, m << shift)
-            box_size = dr.select(full, box_size, level.size)
-            occupied &= full
-        return occupied, box_lo, box_size
+    def box(self, idx, active):
+        """The box the traversal looks at for cell ``idx``: ``(occupied, lo, size)``,
+        with ``lo`` and ``size`` in cells per axis. That is the cell itself where its
+        brick may hold the iso-value, else the cube of bricks within Chebyshev distance
+        ``D - 1`` of its brick (all empty), clipped to the grid."""
+        if not self.brick:
+            return mi.Bool(True), idx, mi.Vector3i(1)
+        shift = self.brick.bit_length() - 1
+        bx, by, _ = self.bricks_xyz
+        m = idx >> shift
+        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+        dist = mi.Int32(gather(self.distance, b, active, getattr(mi, "UInt8", None)))
+        occupied = dist == 0
+        cells = mi.Vector3i([n - 1 for n in self.shape_xyz])
+        lo = dr.maximum((m - (dist - 1)) << shift, 0)
+        hi = dr.minimum((m + dist) << shift, cells)
+        return (occupied, dr.select(occupied, idx, lo),
+                dr.select(occupied, mi.Vector3i(1), hi - lo))
 
     def corners(self, idx, iso, active):
         """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
@@ -133,11 +140,11 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
     active = mi.Bool(active)
 
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
-        # ---- Which box to look at: the cell, or its whole brick if that is empty
-        occupied, box_lo, box_size = grid.box(idx, iso, active)
+        # ---- Which box to look at: the cell, or the empty cube of bricks around it
+        occupied, box_lo, box_size = grid.box(idx, active)
 
         # ---- Where the ray leaves the box
-        bound = mi.Vector3f(box_lo + dr.select(pos, box_size, 0))
+        bound = mi.Vector3f(box_lo + dr.select(pos, box_size, mi.Vector3i(0)))
         t_axis = dr.select(d == 0, dr.inf, (bound - o) * inv_d)
         s_next = dr.minimum(dr.min(t_axis), s_end)
 

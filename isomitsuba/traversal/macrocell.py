@@ -1,14 +1,17 @@
-"""Min-max macrocell grid for empty-space skipping.
+"""Min-max macrocell grid and the empty-space distance the traversal leaps by.
 
-A macrocell ("brick") groups ``brick^3`` cells. It stores the minimum and maximum of
+A macrocell ("brick") groups ``brick^3`` cells. Its minimum and maximum are taken over
 all samples on its cells' corners, i.e. over the nodes ``[m*brick, (m+1)*brick]``
 (inclusive: bricks share their boundary nodes). The trilinear interpolant inside a cell
 is bounded by its corner values, so a brick with ``iso`` outside ``[min, max]`` holds no
-surface and the traversal can skip it whole.
+surface.
 
-Storing min *and* max, rather than an occupancy bit per iso-value, makes the structure
-independent of the iso-value: changing the iso-value rebuilds nothing, the comparison
-happens in the traversal kernel against an opaque iso-value.
+The min-max grid does not depend on the iso-value and is built once. What the traversal
+kernel reads is derived from it per iso-value, in a few milliseconds: for every brick
+the Chebyshev (chessboard) distance, in bricks, to the nearest brick that may hold the
+surface. A ray in a brick at distance ``D > 0`` can leap across the whole cube of
+``(2D - 1)^3`` bricks around it, which is empty by construction. That is one byte per
+brick, and far fewer loop iterations than stepping brick by brick.
 """
 
 from __future__ import annotations
@@ -37,3 +40,36 @@ def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray
         lo = np.minimum.reduce([take(lo, o) for o in range(brick + 1)])
         hi = np.maximum.reduce([take(hi, o) for o in range(brick + 1)])
     return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+
+
+# Distances are capped (a smaller distance only means a shorter, still safe, leap); this
+# bounds the rebuild time on an iso-value change and fits a byte.
+MAX_DISTANCE = 32
+
+
+def empty_distance(mins: np.ndarray, maxs: np.ndarray, iso: float,
+                   cap: int = MAX_DISTANCE) -> np.ndarray:
+    """Chebyshev distance (in bricks, capped at ``cap``) from every brick to the nearest
+    brick whose ``[min, max]`` contains ``iso``; 0 for those bricks. uint8, same shape.
+
+    Exact, by repeated 3x3x3 dilation of the occupied set (separable, one pass per
+    axis): after ``r`` dilations it covers exactly the bricks within distance ``r``.
+    """
+    reach = (mins <= iso) & (maxs >= iso)
+    dist = np.full(reach.shape, cap, dtype=np.uint8)
+    dist[reach] = 0
+    for r in range(1, cap):
+        grown = reach.copy()
+        for axis in range(grown.ndim):
+            step = grown.copy()
+            lo = [slice(None)] * grown.ndim
+            hi = [slice(None)] * grown.ndim
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            step[tuple(hi)] |= grown[tuple(lo)]
+            step[tuple(lo)] |= grown[tuple(hi)]
+            grown = step
+        dist[grown & ~reach] = r
+        if grown.all() or not grown.any():
+            break
+        reach = grown
+    return dist

@@ -1,0 +1,64 @@
+"""Min-max bricks and the empty-space distance field (numpy only).
+
+Both are checked against brute force: the brick bounds against explicit min/max over
+each brick's nodes, the distance field against the Chebyshev distance to every occupied
+brick. An underestimated distance would only cost speed, an overestimated one would
+skip surface, so the test demands equality (below the cap)."""
+
+import numpy as np
+import pytest
+
+from isomitsuba.traversal.macrocell import MAX_DISTANCE, brick_minmax, empty_distance
+
+
+@pytest.mark.parametrize("shape,brick", [((5, 7, 9), 2), ((9, 9, 8), 4), ((3, 17, 6), 8)])
+def test01_brick_minmax_brute_force(shape, brick):
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=shape).astype(np.float32)
+    lo, hi = brick_minmax(v, brick)
+    cells = np.array(shape) - 1
+    assert lo.shape == tuple(-(-cells // brick))
+    for k, j, i in np.ndindex(lo.shape):
+        # Nodes [m*b, (m+1)*b] inclusive, clipped to the grid
+        block = v[k * brick:(k + 1) * brick + 1, j * brick:(j + 1) * brick + 1,
+                  i * brick:(i + 1) * brick + 1]
+        assert lo[k, j, i] == block.min() and hi[k, j, i] == block.max()
+
+
+def chebyshev_brute(occupied, cap):
+    pts = np.argwhere(occupied)
+    out = np.full(occupied.shape, cap, dtype=np.int64)
+    if len(pts):
+        for idx in np.ndindex(occupied.shape):
+            out[idx] = min(cap, np.abs(pts - np.array(idx)).max(axis=1).min())
+    return out
+
+
+@pytest.mark.parametrize("density", [0.0, 0.002, 0.05, 0.5, 1.0])
+def test02_empty_distance_is_exact(density):
+    rng = np.random.default_rng(1)
+    shape = (6, 11, 13)
+    mins = rng.uniform(0, 1, shape).astype(np.float32)
+    maxs = mins + 0.01
+    occupied = rng.uniform(0, 1, shape) < density
+    iso = 2.0                                     # only the bricks raised below hold it
+    mins[occupied], maxs[occupied] = 1.5, 2.5
+    dist = empty_distance(mins, maxs, iso)
+    assert dist.dtype == np.uint8
+    assert np.array_equal(dist, chebyshev_brute(occupied, MAX_DISTANCE))
+
+
+def test03_iso_at_brick_bounds_counts_as_occupied():
+    mins = np.zeros((1, 1, 3), np.float32)
+    maxs = np.array([[[1.0, 2.0, 3.0]]], np.float32)
+    assert empty_distance(mins, maxs, 2.0).tolist() == [[[1, 0, 0]]]
+    assert empty_distance(mins, maxs, 0.0).tolist() == [[[0, 0, 0]]]
+
+
+def test04_distance_capped():
+    occupied = np.zeros((1, 1, 80), bool)
+    occupied[0, 0, 0] = True
+    mins = np.where(occupied, 0.0, 5.0).astype(np.float32)
+    dist = empty_distance(mins, mins + 1, 0.5, cap=10)
+    assert dist[0, 0, :12].tolist() == list(range(10)) + [10, 10]
+    assert dist.max() == 10
