@@ -52,24 +52,23 @@ def empty_distance(mins: np.ndarray, maxs: np.ndarray, iso: float,
     """Chebyshev distance (in bricks, capped at ``cap``) from every brick to the nearest
     brick whose ``[min, max]`` contains ``iso``; 0 for those bricks. uint8, same shape.
 
-    Exact, by repeated 3x3x3 dilation of the occupied set (separable, one pass per
-    axis): after ``r`` dilations it covers exactly the bricks within distance ``r``.
+    Exact, by repeated 3x3x3 dilation of the occupied set (separable, in place, one
+    pass per axis): a brick's distance is the number of dilations it takes to reach it.
     """
     reach = (mins <= iso) & (maxs >= iso)
-    dist = np.full(reach.shape, cap, dtype=np.uint8)
-    dist[reach] = 0
-    for r in range(1, cap):
-        grown = reach.copy()
-        for axis in range(grown.ndim):
-            step = grown.copy()
-            lo = [slice(None)] * grown.ndim
-            hi = [slice(None)] * grown.ndim
-            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-            step[tuple(hi)] |= grown[tuple(lo)]
-            step[tuple(lo)] |= grown[tuple(hi)]
-            grown = step
-        dist[grown & ~reach] = r
-        if grown.all() or not grown.any():
+    dist = (~reach).astype(np.uint8)
+    if not reach.any():
+        return np.full(reach.shape, cap, dtype=np.uint8)
+    for _ in range(1, cap):
+        if reach.all():
             break
-        reach = grown
+        for axis in range(reach.ndim):
+            lo = [slice(None)] * reach.ndim
+            hi = [slice(None)] * reach.ndim
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            # numpy buffers overlapping operands, so these read the values before the
+            # update; together they OR in both neighbours along the axis
+            reach[tuple(hi)] |= reach[tuple(lo)]
+            reach[tuple(lo)] |= reach[tuple(hi)]
+        dist += ~reach
     return dist

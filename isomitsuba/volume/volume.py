@@ -80,6 +80,8 @@ class Volume:
                 f"x={i}, y={j}, z={k}: {arr[k, j, i]}); clean the data first")
         arr.setflags(write=False)
         object.__setattr__(self, "data", arr)
+        # Cached: iso-value checks (every set_iso) must not rescan the samples
+        object.__setattr__(self, "_range", (float(arr.min()), float(arr.max())))
         object.__setattr__(self, "spacing", _triple("spacing", self.spacing, positive=True))
         object.__setattr__(self, "origin", _triple("origin", self.origin, positive=False))
 
@@ -103,7 +105,7 @@ class Volume:
     @property
     def value_range(self) -> tuple[float, float]:
         """(min, max) of the samples."""
-        return float(self.data.min()), float(self.data.max())
+        return self._range
 
     # ---------------------------------------------------------------- iso-value
     def check_iso(self, iso: float) -> float:
