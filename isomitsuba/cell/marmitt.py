@@ -35,10 +35,11 @@ def _derivative_roots(k, s0, s1):
     disc = dr.fma(qb, qb, -4 * qa * c)
     # Numerically stable quadratic formula; q == 0 only when qb == disc == 0
     q = -0.5 * (qb + dr.copysign(dr.sqrt(dr.maximum(disc, 0)), qb))
-    # rcp, not '/': inf/NaN (dropped below) instead of an exception in scalar variants
-    r1 = q * dr.rcp(qa)  # inf/NaN when the derivative is linear (qa == 0)
+    # rcp, not '/': inf/NaN (dropped below) instead of an exception in scalar variants.
+    # A linear derivative (qa == 0) needs no special case: then q = -qb, so r2 = c / q
+    # is its root, and r1 = q / qa is infinite.
+    r1 = q * dr.rcp(qa)
     r2 = c * dr.rcp(q)
-    r2 = dr.select(qa == 0, -c * dr.rcp(qb), r2)
     valid = disc >= 0
     r1 = dr.select(valid & (r1 > s0) & (r1 < s1), r1, s1)
     r2 = dr.select(valid & (r2 > s0) & (r2 < s1), r2, s1)
