@@ -505,12 +505,18 @@ def main(argv=None) -> int:
         render_ms(mi, dr, peers[name]["scene"])
 
     # ------------------------------------------------------------------ Timed renders
-    print(f"timed renders ({args.runs} rounds, peers interleaved) ...", flush=True)
+    # Rounds interleave the peers (machine noise spreads over all of them); within a
+    # round each peer renders once untimed, then timed, so that it is timed with its
+    # own data in the caches, as when a user renders frames of one scene, rather than
+    # with the previous peer's.
+    print(f"timed renders ({args.runs} rounds, peers interleaved, each after a warm "
+          f"render) ...", flush=True)
     dr.kernel_history()
     for name in timed:
         peers[name]["times"] = []
     for _ in range(args.runs):
         for name in timed:
+            render_ms(mi, dr, peers[name]["scene"])
             ms, _ = render_ms(mi, dr, peers[name]["scene"])
             peers[name]["times"].append(ms)
     steady = jit_summary(dr, dr.kernel_history())
@@ -695,7 +701,8 @@ def main(argv=None) -> int:
         f"shadows=false unless stated. Every peer is its own scene in this one process; "
         f"timed renders are interleaved round-robin over the peers "
         f"(`img = mi.render(scene); dr.eval(img); dr.sync_thread()`), after the first render "
-        f"and one more warm-up.")
+        f"and one more warm-up; in every round each peer renders once untimed right before "
+        f"its timed render, so it is timed with its own data in the caches.")
     say()
     say(f"Marching cubes (skimage {__import__('skimage').__version__}, lewiner, level={iso0:g}): "
         f"{mc_ms:.0f} ms, {len(mc_verts)} vertices, {len(mc_faces)} triangles.")
@@ -897,7 +904,8 @@ def main(argv=None) -> int:
         say(line)
     say()
 
-    say(f"## Raw timed renders, shadows=false (ms, in order; rounds interleaved over the peers)")
+    say(f"## Raw timed renders, shadows=false (ms, in order; rounds interleaved over the peers, "
+        f"each timed render right after an untimed one of the same peer)")
     say()
     for name in timed:
         say(f"    {name:28s} " + " ".join(f"{t:6.1f}" for t in peers[name]["times"]))
