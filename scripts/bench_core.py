@@ -834,6 +834,9 @@ def main(argv=None) -> int:
             f"at the reference hit; rays over 1e-4 cells: {int(np.sum(err > 1e-4))}")
         for i, c in zip(worst, cos):
             say(f"    ({i % res}, {i // res})  {err[i]:.3e}  {c:.4f}")
+        signed = ((peer_t[ref_name] - t_ref) * cells_per_t)[both]
+        say(f"{ref_name}: signed depth error (peer - reference) mean {signed.mean():.2e} cells, "
+            f"{100 * np.mean(signed > 0):.1f} % of hits late, {100 * np.mean(signed < 0):.1f} % early")
         say()
 
     # ---- Fresh process
