@@ -99,8 +99,10 @@ def parse_args(argv=None):
     p.add_argument("--no-shadows", action="store_true", help="skip the shadows=true rows")
     p.add_argument("--fresh-runs", type=int, default=3,
                    help="fresh-process runs per cache state (default 3)")
+    p.add_argument("--time-peer", default=None, help=argparse.SUPPRESS)  # child mode
+    p.add_argument("--shadow-runs", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.runs < 5:
+    if args.runs < 5 and args.time_peer is None:
         p.error("--runs must be >= 5")
     return args
 
@@ -226,6 +228,36 @@ def render_ms(mi, dr, scene, integrator=None):
     dr.eval(img)
     dr.sync_thread()
     return (time.perf_counter() - t0) * 1e3, img
+
+
+def time_peer_child(mi, dr, peers, args) -> int:
+    """Child mode: warm up, time ``args.runs`` renders of the one peer built, print JSON."""
+    (name, p), = peers.items()
+    for _ in range(2):
+        render_ms(mi, dr, p["scene"])
+    times = [render_ms(mi, dr, p["scene"])[0] for _ in range(args.runs)]
+    shadow_times = []
+    if args.shadow_runs:
+        shadow_int = mi.load_dict({"type": "isodirect", "shading": "phong", "shadows": True,
+                                   **PHONG})
+        for _ in range(2):
+            render_ms(mi, dr, p["scene"], shadow_int)
+        shadow_times = [render_ms(mi, dr, p["scene"], shadow_int)[0]
+                        for _ in range(args.shadow_runs)]
+    print("TIMES " + json.dumps({"peer": name, "times": times, "shadow_times": shadow_times}))
+    return 0
+
+
+def time_in_child(name, args, runs, shadows) -> dict:
+    """Time one peer in a fresh process (same kernel cache as this one)."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--time-peer", name,
+           "--runs", str(runs), "--res", str(args.res), "--iso", str(args.iso),
+           "--kernel-cache", "user", "--shadow-runs", str(runs if shadows else 0)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+    for line in proc.stdout.splitlines():
+        if line.startswith("TIMES "):
+            return json.loads(line[6:])
+    raise RuntimeError(f"timing child for {name!r} failed:\n{proc.stdout}\n{proc.stderr}")
 
 
 def jit_summary(dr, history) -> dict:
@@ -389,6 +421,8 @@ def main(argv=None) -> int:
     peers = {}          # name -> dict(scene, kind, build_ms, ...)
 
     def add_peer(name, kind, build, primary=False, **extra):
+        if args.time_peer is not None and name != args.time_peer:
+            return
         dr.kernel_history()
         t0 = time.perf_counter()
         try:
@@ -482,6 +516,9 @@ def main(argv=None) -> int:
 
     timed = [n for n, p in peers.items() if p["kind"] != "sdf-diag"]
 
+    if args.time_peer is not None:
+        return time_peer_child(mi, dr, peers, args)
+
     # ------------------------------------------------------------------ First renders
     print("first renders ...", flush=True)
     images = {}
@@ -505,21 +542,21 @@ def main(argv=None) -> int:
         render_ms(mi, dr, peers[name]["scene"])
 
     # ------------------------------------------------------------------ Timed renders
-    # Rounds interleave the peers (machine noise spreads over all of them); within a
-    # round each peer renders once untimed, then timed, so that it is timed with its
-    # own data in the caches, as when a user renders frames of one scene, rather than
-    # with the previous peer's.
-    print(f"timed renders ({args.runs} rounds, peers interleaved, each after a warm "
-          f"render) ...", flush=True)
-    dr.kernel_history()
+    # Every peer is timed in a fresh child process of its own: in one process, rendering
+    # the sdfgrid scenes slowed later renders of the other scenes down (the mesh from 11
+    # to 18 ms), so in-process numbers depended on the order. Two rounds of children
+    # interleave the peers, so that machine noise spreads over all of them.
+    print(f"timed renders (each peer in its own process, 2 rounds) ...", flush=True)
+    half = -(-args.runs // 2)
     for name in timed:
         peers[name]["times"] = []
-    for _ in range(args.runs):
+        peers[name]["shadow_times"] = []
+    for _ in range(2):
         for name in timed:
-            render_ms(mi, dr, peers[name]["scene"])
-            ms, _ = render_ms(mi, dr, peers[name]["scene"])
-            peers[name]["times"].append(ms)
-    steady = jit_summary(dr, dr.kernel_history())
+            child = time_in_child(name, args, half, shadows=not args.no_shadows and (
+                peers[name]["primary"] or name.startswith("isosurface")))
+            peers[name]["times"] += child["times"]
+            peers[name]["shadow_times"] += child["shadow_times"]
     for name in timed:
         p = peers[name]
         p["median_ms"] = float(np.median(p["times"]))
@@ -532,17 +569,8 @@ def main(argv=None) -> int:
     # ------------------------------------------------------------------ Shadow rows
     shadow_rows = []
     if not args.no_shadows:
-        print("shadows=true renders ...", flush=True)
-        shadow_int = mi.load_dict({"type": "isodirect", "shading": "phong", "shadows": True,
-                                   **PHONG})
-        snames = [n for n in timed if peers[n]["primary"] or n.startswith("isosurface")]
-        st = {n: [] for n in snames}
-        for n in snames:
-            render_ms(mi, dr, peers[n]["scene"], shadow_int)
-            render_ms(mi, dr, peers[n]["scene"], shadow_int)
-        for _ in range(args.runs):
-            for n in snames:
-                st[n].append(render_ms(mi, dr, peers[n]["scene"], shadow_int)[0])
+        snames = [n for n in timed if peers[n]["shadow_times"]]
+        st = {n: peers[n]["shadow_times"] for n in snames}
         s_iso = float(np.median(st[ref_name])) if ref_name in st else None
         for n in snames:
             m = float(np.median(st[n]))
@@ -698,11 +726,12 @@ def main(argv=None) -> int:
         f"origin {CAMERA['origin']}, target {CAMERA['target']}), one point light "
         f"(position {LIGHT['position']}, intensity {LIGHT['intensity']:g}), `isodirect` Phong "
         f"(ambient {PHONG['ambient']}, specular {PHONG['specular']}, exponent {PHONG['exponent']:g}), "
-        f"shadows=false unless stated. Every peer is its own scene in this one process; "
-        f"timed renders are interleaved round-robin over the peers "
-        f"(`img = mi.render(scene); dr.eval(img); dr.sync_thread()`), after the first render "
-        f"and one more warm-up; in every round each peer renders once untimed right before "
-        f"its timed render, so it is timed with its own data in the caches.")
+        f"shadows=false unless stated. First renders, iso-value changes and accuracy use one "
+        f"scene per peer in this process. Frame times come from a fresh child process per "
+        f"peer (2 warm-up renders, then `img = mi.render(scene); dr.eval(img); "
+        f"dr.sync_thread()` timed), two rounds of children over all peers: in one process, "
+        f"rendering the sdfgrid scenes slowed later renders of the other scenes (the mesh "
+        f"from ~11 to ~18 ms), so in-process times depended on the order of the peers.")
     say()
     say(f"Marching cubes (skimage {__import__('skimage').__version__}, lewiner, level={iso0:g}): "
         f"{mc_ms:.0f} ms, {len(mc_verts)} vertices, {len(mc_faces)} triangles.")
@@ -743,7 +772,7 @@ def main(argv=None) -> int:
     say()
 
     # ---- Frame times
-    say(f"## Frame time (shadows=false), median of {args.runs}")
+    say(f"## Frame time (shadows=false), median of {2 * half}")
     say()
     rows = []
     for name in timed:
@@ -764,8 +793,8 @@ def main(argv=None) -> int:
         f"only; 'compiled' = not in any cache, 'disk' = loaded from the on-disk cache, 'memory' = "
         f"already compiled in this process). Scenes whose traced code is identical share a kernel: "
         f"the sdfgrid and mesh scenes all run one render kernel (Embree is called from it), so only "
-        f"the first of them compiles it; the film kernel is shared by all. Steady-state timed "
-        f"renders: {describe_cache(steady)}.")
+        f"the first of them compiles it; the film kernel is shared by all. The timing "
+        f"children load every kernel from the on-disk cache the first renders filled.")
     if t_iso and prim_sdf in peers and prim_mesh in peers:
         say(f"- ratio sdfgrid/isosurface = {peers[prim_sdf]['median_ms'] / t_iso:.2f} "
             f"({prim_sdf}); mesh/isosurface = {peers[prim_mesh]['median_ms'] / t_iso:.2f} "
@@ -775,7 +804,7 @@ def main(argv=None) -> int:
     say()
 
     if shadow_rows:
-        say(f"## Frame time with shadows=true (same scenes, `mi.render(scene, integrator=...)`), median of {args.runs}")
+        say(f"## Frame time with shadows=true (same child processes, `mi.render(scene, integrator=...)`), median of {2 * half}")
         say()
         say(table(["peer", "frame ms (median)", "min ms", "x isosurface"], shadow_rows))
         say()
