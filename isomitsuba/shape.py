@@ -320,7 +320,8 @@ class IsoSurface:
         si.sh_frame = mi.Frame3f(si.n)
         si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t
         si.uv = mi.Point2f(u.x, u.y)
-        si.wi = si.to_local(-ray.d)
+        # Escaped rays carry the world-space -d, as Mitsuba's own interactions do
+        si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
         si.shape = pi.shape
         si.prim_index = pi.prim_index
         si.time = ray.time

@@ -67,13 +67,14 @@ def bracket(k, s0, s1, f0=None, f1=None):
 def refine(k, lo, hi, iterations: int = 8):
     """Root of the cubic ``k`` inside the monotone bracket ``[lo, hi]``.
 
-    Safeguarded Newton: every step shrinks an inclusive bracket, and a Newton step that
-    leaves it is replaced by the bracket's secant point (then by bisection), so it
-    cannot diverge. The secant fallback matters when the root sits at a bracket end of
-    a convex piece: there Newton from the inside overshoots every time, and bisection
-    alone would gain only one bit per step. Plain regula falsi stalls on one-sided
-    convergence; the mix reaches float32 accuracy in a few steps. ``iterations`` is
-    unrolled into the kernel (a small fixed count).
+    Safeguarded Newton, started at the bracket's secant point: every step shrinks an
+    inclusive bracket, and a Newton step that leaves it is replaced by bisection, so it
+    cannot diverge. The secant start matters when the root sits at the end of a convex
+    piece: from the midpoint, Newton overshoots there every time and bisection gains one
+    bit per step (one BrainSmall camera ray stopped 8.4e-3 cells early that way); from
+    the secant point it converges at once. Plain regula falsi stalls on one-sided
+    convergence. ``iterations`` is unrolled into the kernel (a small fixed count; 8
+    reach float32 accuracy on every BrainSmall camera ray, 6 leave a few at 3e-4 cells).
     """
     f_lo, f_hi = eval_cubic(k, lo), eval_cubic(k, hi)
     # Orientation of the monotone bracket; from both ends, so that a bracket widened
@@ -83,17 +84,14 @@ def refine(k, lo, hi, iterations: int = 8):
     def inside(v):
         return (v >= lo) & (v <= hi)
 
-    def secant():
-        return dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
-
-    x = dr.select(inside(secant()), secant(), 0.5 * (lo + hi))
+    x = dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
+    x = dr.select(inside(x), x, 0.5 * (lo + hi))
     for _ in range(iterations):
         fx = eval_cubic(k, x)
         below = (fx <= 0) == rising         # the root lies above x
-        lo, f_lo = dr.select(below, x, lo), dr.select(below, fx, f_lo)
-        hi, f_hi = dr.select(below, hi, x), dr.select(below, f_hi, fx)
+        lo = dr.select(below, x, lo)
+        hi = dr.select(below, hi, x)
         xn = x - fx * dr.rcp(eval_cubic_deriv(k, x))
-        xs = secant()
-        xn = dr.select(inside(xn), xn, dr.select(inside(xs), xs, 0.5 * (lo + hi)))
+        xn = dr.select(inside(xn), xn, 0.5 * (lo + hi))
         x = dr.select(fx == 0, x, xn)       # an exact root stays put
     return x

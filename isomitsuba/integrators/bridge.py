@@ -19,10 +19,32 @@ def isosurfaces(scene) -> list:
     return [s.isosurface for s in scene.shapes() if hasattr(s, "isosurface")]
 
 
+def has_native_shapes(scene) -> bool:
+    """Whether ``scene`` holds shapes other than iso-surface stand-ins."""
+    return any(not hasattr(s, "isosurface") for s in scene.shapes())
+
+
+def _no_hit(ray):
+    """The interaction of a ray that escapes: t = inf and, as Mitsuba sets it for
+    escaped rays (environment emitters read it), wi = -d in world space."""
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.t = mi.Float(dr.inf)
+    si.wi = -ray.d
+    si.time = ray.time
+    si.wavelengths = ray.wavelengths
+    return si
+
+
 def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
-    """Closest surface interaction over the native shapes and the iso-surfaces ``isos``."""
+    """Closest surface interaction over the native shapes and the iso-surfaces ``isos``.
+
+    Scenes of iso-surfaces only skip the native query (their stand-ins are never hit).
+    """
     active = mi.Bool(active)
-    si = scene.ray_intersect(ray, ray_flags, mi.Bool(True), active)
+    if has_native_shapes(scene):
+        si = scene.ray_intersect(ray, ray_flags, mi.Bool(True), active)
+    else:
+        si = _no_hit(ray)
     for iso in isos:
         # Only hits in front of the best one so far count
         clipped = mi.Ray3f(ray)
@@ -37,7 +59,7 @@ def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
 def ray_test(scene, ray, isos, active=True):
     """Whether anything, native or iso-surface, blocks ``ray`` within ``[0, ray.maxt]``."""
     active = mi.Bool(active)
-    hit = scene.ray_test(ray, active)
+    hit = scene.ray_test(ray, active) if has_native_shapes(scene) else mi.Bool(False)
     for iso in isos:
         hit |= iso.ray_test(ray, active & ~hit)
     return hit
