@@ -79,7 +79,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .cell import METHODS, NORMALS
+from .cell import METHODS, NORMALS, make_method
 from .cell.cubic import cubic_coefficients
 from .cell.normals import exact_gradient, interpolated_gradient, vertex_gradients
 from .data import resolve_data_file
@@ -189,7 +189,8 @@ class IsoSurface:
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
         self._shape_ptr = self._no_shape
-        self._bracket, self._refine = METHODS[self.method]
+        self._method = make_method(self.method)
+        self._bracket, self._refine = self._method.bracket, self._method.refine
 
     # ------------------------------------------------------------------ setup
     def _build_grid(self) -> GridBuffers:
@@ -276,7 +277,7 @@ class IsoSurface:
         k = cubic_coefficients(c, origin, d)
         # The loop's float32 origin is off by ~1e-6 cells: widen its bracket a little
         margin = 1e-4 * dr.rcp(dr.norm(d))
-        sigma = self._refine(k, hit.lo - margin, hit.hi + margin)
+        sigma = self._refine(k, hit.lo, hit.hi, margin)
         t = mi.Float(t_near + (s_cell + mi.Float64(sigma)))
         found = hit.found & (t <= ray.maxt)
 

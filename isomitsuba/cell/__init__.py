@@ -1,19 +1,44 @@
 """Per-cell routines: intersection methods and normal estimators, each behind a registry.
 
-``METHODS`` maps an intersection method name to a pair of pure Dr.Jit functions with a
-shared signature (see :mod:`.marmitt`):
+An intersection method is a small class with a shared interface (see
+:class:`.marmitt.Marmitt`):
 
 - ``bracket(k, s0, s1, f0, f1) -> (hit, lo, hi)`` runs in the traversal loop for every
-  candidate cell, on the cell's cubic ``k``;
-- ``refine(k, lo, hi) -> s`` runs once per ray, after the loop.
+  candidate cell, on the cell's cubic ``k`` (see :mod:`.cubic`) over the local interval
+  ``[s0, s1]`` with end values ``f0``, ``f1``;
+- ``refine(k, lo, hi, margin) -> s`` runs once per ray, after the loop (``margin``: how
+  far the loop's float32 bracket may be off, in the local parameter);
+- ``parameters``: its tunable parameters and their defaults; ``exact``: whether it
+  returns the first root of the interpolant.
 
-Adding a method is one module and one line here.
+Adding a method is one class and one line in ``METHODS``. :func:`intersect_cells` runs a
+method on a batch of single cells.
 """
 
+from ..errors import ParameterError, check_choice
 from . import marmitt
 
 METHODS = {
-    "marmitt": (marmitt.bracket, marmitt.refine),
+    "marmitt": marmitt.Marmitt,
 }
 
 NORMALS = ("exact", "grid")
+
+
+def make_method(name: str, **params):
+    """The intersection method ``name`` with ``params`` (unknown ones are refused)."""
+    cls = METHODS[check_choice("method", name, METHODS)]
+    unknown = set(params) - set(cls.parameters)
+    if unknown:
+        valid = ", ".join(cls.parameters) or "none"
+        raise ParameterError(f'method "{name}": unknown parameter(s) '
+                             f'{", ".join(sorted(unknown))}; valid: {valid}')
+    method = cls()
+    for key, default in cls.parameters.items():
+        setattr(method, key, type(default)(params.get(key, default)))
+    return method
+
+
+from .batch import intersect_cells  # noqa: E402  (needs METHODS)
+
+__all__ = ["METHODS", "NORMALS", "make_method", "intersect_cells"]

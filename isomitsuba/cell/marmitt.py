@@ -64,8 +64,12 @@ def bracket(k, s0, s1, f0=None, f1=None):
     return hit_a | hit_b | hit_c, lo, hi
 
 
-def refine(k, lo, hi, iterations: int = 8):
+def refine(k, lo, hi, margin=0.0, iterations: int = 8):
     """Root of the cubic ``k`` inside the monotone bracket ``[lo, hi]``.
+
+    ``margin`` widens the bracket on both sides first (the traversal's float32 bracket
+    may be off by rounding); an end of the original bracket where the cubic is exactly
+    zero is returned as it is (e.g. a flat cell at the iso-value: its entry).
 
     Safeguarded Newton, started at the bracket's secant point: every step shrinks an
     inclusive bracket, and a Newton step that leaves it is replaced by bisection, so it
@@ -76,6 +80,9 @@ def refine(k, lo, hi, iterations: int = 8):
     convergence. ``iterations`` is unrolled into the kernel (a small fixed count; 8
     reach float32 accuracy on every BrainSmall camera ray, 6 leave a few at 3e-4 cells).
     """
+    exact_lo, exact_hi = eval_cubic(k, lo) == 0, eval_cubic(k, hi) == 0
+    lo0, hi0 = lo, hi
+    lo, hi = lo - margin, hi + margin
     f_lo, f_hi = eval_cubic(k, lo), eval_cubic(k, hi)
     # Orientation of the monotone bracket; from both ends, so that a bracket widened
     # slightly past its end still orients correctly
@@ -94,4 +101,18 @@ def refine(k, lo, hi, iterations: int = 8):
         xn = x - fx * dr.rcp(eval_cubic_deriv(k, x))
         xn = dr.select(inside(xn), xn, 0.5 * (lo + hi))
         x = dr.select(fx == 0, x, xn)       # an exact root stays put
-    return x
+    return dr.select(exact_lo, lo0, dr.select(exact_hi, hi0, x))
+
+
+class Marmitt:
+    """Exact first hit: bracket in the loop, refine once per ray (the functions above)."""
+
+    name = "marmitt"
+    parameters = {}           # name -> default; none for this method
+    exact = True              # returns the first root of the cell's interpolant
+
+    def bracket(self, k, s0, s1, f0, f1):
+        return bracket(k, s0, s1, f0, f1)
+
+    def refine(self, k, lo, hi, margin=0.0):
+        return refine(k, lo, hi, margin)

@@ -1,0 +1,149 @@
+"""Per-cell routines on single cells: the cubic, Marmitt's bracketing, the refinement,
+and the batch API, against closed-form fields (trilinear interpolation reproduces any
+field of the form a + b x + c y + d z + e xy + f yz + g xz + h xyz exactly)."""
+
+import numpy as np
+import pytest
+
+import isomitsuba
+
+CORNER_OFFSETS = np.array([(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)], float)
+
+
+@pytest.fixture(scope="module")
+def mods():
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import drjit as dr
+    import mitsuba as mi
+    from isomitsuba import cell
+    return mi, dr, cell
+
+
+def corners_of(f):
+    """The 8 corner values c[i + 2j + 4k] of a field f(x, y, z) on the unit cell."""
+    return np.array([f(*p) for p in CORNER_OFFSETS], np.float64)
+
+
+def test01_cubic_matches_trilinear_along_ray(mods):
+    mi, dr, cell = mods
+    from isomitsuba.cell.cubic import cubic_coefficients, eval_cubic
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(500, 8))
+    o, d = rng.uniform(0, 1, (500, 3)), rng.normal(size=(500, 3))
+    s = rng.uniform(0, 1, 500)
+    k = cubic_coefficients([mi.Float(c[:, q]) for q in range(8)], mi.Vector3f(o.T),
+                           mi.Vector3f(d.T))
+    got = np.array(eval_cubic(k, mi.Float(s)), np.float64)
+    p = o + s[:, None] * d
+    w = np.prod(np.where(CORNER_OFFSETS[None], p[:, None], 1 - p[:, None]), axis=2)
+    want = (w * c).sum(axis=1)
+    assert np.abs(got - want).max() < 1e-5 * (1 + np.abs(c).max())
+
+
+def test02_three_roots_first_is_returned(mods):
+    mi, dr, cell = mods
+    # f = (x - 0.2)(x - 0.5)(x - 0.8) is not trilinear in x; instead use a product of
+    # three axes along the diagonal: f = (x - a)(y - b)(z - c) crosses zero three times
+    # along o + t (1, 1, 1) when a, b, c differ.
+    a, b, cz = 0.2, 0.5, 0.8
+    c = corners_of(lambda x, y, z: (x - a) * (y - b) * (z - cz))
+    t = cell.intersect_cells(c[None], 0.0, [[0, 0, 0]], [[1, 1, 1]], 0.0, 1.0)
+    assert t[0] == pytest.approx(0.2, abs=1e-6)
+    # From t = 0.3 the next root is 0.5, from 0.6 it is 0.8
+    t = cell.intersect_cells(np.stack([c, c]), 0.0, [[0, 0, 0]] * 2, [[1, 1, 1]] * 2,
+                             [0.3, 0.6], 1.0)
+    assert t == pytest.approx([0.5, 0.8], abs=1e-6)
+
+
+def test03_double_crossing_inside_one_cell(mods):
+    mi, dr, cell = mods
+    # f = (x - 1/2)(y - 1/2) along o + t (1, -1, 0) from (0, 1, z): f(t) = -(t - 1/2)^2,
+    # a tangent touch at t = 1/2; at iso = -0.04 the crossings are at t = 0.3 and 0.7
+    c = corners_of(lambda x, y, z: (x - 0.5) * (y - 0.5))
+    t = cell.intersect_cells(c[None], -0.04, [[0, 1, 0.5]], [[1, -1, 0]], 0.0, 1.0)
+    assert t[0] == pytest.approx(0.3, abs=1e-6)
+    # Both ends on the same side (f(0) = f(1) = -0.25 < iso): found only by the split
+    t = cell.intersect_cells(c[None], -0.3, [[0, 1, 0.5]], [[1, -1, 0]], 0.0, 1.0)
+    assert np.isinf(t[0])
+
+
+def test04_tangent_touch_counts_only_at_exact_zero(mods):
+    mi, dr, cell = mods
+    c = corners_of(lambda x, y, z: (x - 0.5) * (y - 0.5))
+    # f(t) = -(t - 1/2)^2 touches iso = 0 at t = 1/2 exactly (0.5 is exact in float32)
+    t = cell.intersect_cells(c[None], 0.0, [[0, 1, 0.5]], [[1, -1, 0]], 0.0, 1.0)
+    assert t[0] == pytest.approx(0.5, abs=1e-6)
+    # Just above the maximum: a miss
+    t = cell.intersect_cells(c[None], 1e-4, [[0, 1, 0.5]], [[1, -1, 0]], 0.0, 1.0)
+    assert np.isinf(t[0])
+
+
+def test05_degenerate_cubics(mods):
+    mi, dr, cell = mods
+    n = 4
+    o = np.array([[0.1, 0.2, 0.3]] * n)
+    # Linear field along the ray (leading two coefficients 0): f = x, root at x = 0.6
+    lin = corners_of(lambda x, y, z: x)
+    # Quadratic along the ray: f = x y on the diagonal direction (1, 1, 0)
+    quad = corners_of(lambda x, y, z: x * y)
+    # Constant: no root, or all root if equal to iso
+    const = np.full(8, 2.0)
+    corners = np.stack([lin, quad, const, const])
+    d = np.array([[1, 0, 0], [1, 1, 0], [1, 0, 0], [1, 0, 0]], float)
+    iso = np.array([0.6, 0.25, 1.0, 2.0])
+    t = cell.intersect_cells(corners, iso, o, d, 0.0, 0.9)
+    # (0.1 + t)(0.2 + t) = 0.25  ->  t = (-0.3 + sqrt(0.09 + 4 * 0.23)) / 2
+    assert t[0] == pytest.approx(0.5, abs=1e-6)
+    assert t[1] == pytest.approx((-0.3 + np.sqrt(0.09 + 0.92)) / 2, abs=1e-6)
+    assert np.isinf(t[2])
+    assert t[3] == pytest.approx(0.0, abs=1e-7)        # f == iso everywhere: hit at entry
+
+
+def test06_refine_converges_at_a_convex_bracket_end(mods):
+    """Regression: a root at the end of a convex monotone piece made every Newton step
+    overshoot; six bisections left 8.4e-3 cells of error (BrainSmall camera ray)."""
+    mi, dr, cell = mods
+    from isomitsuba.cell.marmitt import refine
+    from isomitsuba.cell.cubic import eval_cubic
+    k = tuple(mi.Float(v) for v in (615004.0, 44939.4, 699.853, -28.5881))
+    lo, hi = 0.0, 0.0172455
+    s = float(np.array(refine(k, mi.Float(lo), mi.Float(hi)))[0])
+    f = lambda x: ((615004.0 * x + 44939.4) * x + 699.853) * x - 28.5881
+    # The float64 root by bisection
+    a, b = lo, hi
+    for _ in range(80):
+        m = 0.5 * (a + b)
+        a, b = (m, b) if f(m) < 0 else (a, m)
+    assert abs(s - a) < 1e-7
+    assert abs(float(np.array(eval_cubic(k, mi.Float(s)))[0])) < 1e-2
+
+
+def test07_random_cells_against_dense_sampling(mods):
+    mi, dr, cell = mods
+    rng = np.random.default_rng(7)
+    n = 400
+    c = rng.normal(size=(n, 8))
+    o = rng.uniform(0, 1, (n, 3))
+    d = rng.normal(size=(n, 3))
+    t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0)
+    # Dense samples of the interpolant along each ray (float64)
+    ts = np.linspace(0, 1, 20001)
+    p = o[:, None] + ts[None, :, None] * d[:, None]
+    w = np.prod(np.where(CORNER_OFFSETS[None, None], p[:, :, None], 1 - p[:, :, None]), axis=3)
+    f = (w * c[:, None]).sum(axis=2)
+    sign = np.signbit(f)
+    change = np.argmax(sign[:, 1:] != sign[:, :1], axis=1)
+    has = (sign[:, 1:] != sign[:, :1]).any(axis=1)
+    # Every sampled crossing is found, no earlier than the sample before it
+    assert np.isfinite(t[has]).all()
+    assert (t[has] <= ts[change[has] + 1] + 1e-5).all()
+    assert (t[has] >= ts[change[has]] - 1e-5).all()
+
+
+def test08_method_validation(mods):
+    mi, dr, cell = mods
+    from isomitsuba.errors import ParameterError
+    with pytest.raises(ParameterError, match=r'Invalid method "bogus", must be one of: marmitt'):
+        cell.make_method("bogus")
+    with pytest.raises(ParameterError, match=r'unknown parameter\(s\) eps'):
+        cell.make_method("marmitt", eps=1e-3)
