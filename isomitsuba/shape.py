@@ -23,7 +23,17 @@ directly (no triangle mesh in between).
        the file's. (Default: from the file, else 1)
    * - method
      - string
-     - Intersection method, one of ``cell.METHODS``. (Default: ``marmitt``)
+     - Intersection method: ``marmitt`` (exact: split at the cubic's extrema, refine),
+       ``schwarze`` (closed-form cubic roots), ``neubauer`` (repeated linear
+       interpolation), ``linear``, ``midpoint``; see ``isomitsuba/cell``.
+       (Default: ``marmitt``)
+   * - iterations
+     - integer
+     - ``neubauer`` only: linear interpolation steps. (Default: 3)
+   * - eps
+     - float
+     - ``schwarze`` only: threshold below which the leading coefficient and the
+       discriminant count as zero, relative to their scale. (Default: 1e-5)
    * - normals
      - string
      - ``exact`` (analytic gradient of the cell's interpolant) or ``grid`` (central
@@ -89,8 +99,10 @@ from .traversal.macrocell import brick_minmax, empty_distance
 from .volume import Volume, read_volume
 
 TRAVERSALS = ("macrocell", "dda")
+# Parameters of the intersection methods, accepted where the chosen method has them
+METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
-              "brick", "to_world")
+              "brick", "to_world") + METHOD_PARAMETERS
 
 
 DEFAULT_BRICK = 2
@@ -160,6 +172,9 @@ class IsoSurface:
             spacing = np.array(spacing, dtype=np.float64).reshape(-1)
         self.volume = _load_volume(props, spacing)
         self.method = check_choice("method", str(_get(props, "method", "marmitt")), METHODS)
+        self._method = make_method(self.method, **{
+            p: _get(props, p) for p in METHOD_PARAMETERS if _get(props, p) is not None})
+        self._bracket, self._refine = self._method.bracket, self._method.refine
         self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
         self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),
                                       TRAVERSALS)
@@ -189,8 +204,6 @@ class IsoSurface:
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
         self._shape_ptr = self._no_shape
-        self._method = make_method(self.method)
-        self._bracket, self._refine = self._method.bracket, self._method.refine
 
     # ------------------------------------------------------------------ setup
     def _build_grid(self) -> GridBuffers:

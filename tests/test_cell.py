@@ -147,3 +147,97 @@ def test08_method_validation(mods):
         cell.make_method("bogus")
     with pytest.raises(ParameterError, match=r'unknown parameter\(s\) eps'):
         cell.make_method("marmitt", eps=1e-3)
+
+
+# ------------------------------------------------------------------ The method matrix ---
+
+def single_crossing_cells(n, seed):
+    """Cells whose field is linear along the ray, with one crossing in (0, 1)."""
+    rng = np.random.default_rng(seed)
+    g = rng.normal(size=(n, 3))
+    root = rng.uniform(0.05, 0.95, n)
+    o = rng.uniform(0, 1, (n, 3))
+    d = rng.normal(size=(n, 3))
+    d *= (0.9 / np.abs(d).max(axis=1))[:, None]        # stays within reach of the cell
+    # f(p) = g . (p - o - root d): linear in p (trilinear-exact), zero at t = root
+    p_root = o + root[:, None] * d
+    c = np.stack([((CORNER_OFFSETS[q] - p_root) * g).sum(axis=1) for q in range(8)], axis=1)
+    return c, o, d, root, g
+
+
+@pytest.mark.parametrize("method,bound", [
+    ("marmitt", 1e-6), ("schwarze", 1e-5), ("linear", 1e-6), ("neubauer", 1e-6)])
+def test09_linear_fields(mods, method, bound):
+    """Along a ray where the field is linear, linear interpolation is exact, so these
+    methods must find the root to float32 accuracy. The bound is on the field error at
+    the hit relative to the corner magnitudes, |dt| |g . d| / max|c|: float32 corners
+    carry ~6e-8 relative error, and a ray almost parallel to the level set (small
+    g . d) turns that into a large dt. 1e-6 allows a few roundings; the closed-form solve
+    gets 1e-5 (it divides by a leading coefficient that is zero up to rounding)."""
+    mi, dr, cell = mods
+    c, o, d, root, g = single_crossing_cells(500, 11)
+    t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0, method=method)
+    assert np.isfinite(t).all()
+    slope = np.abs((g * d).sum(axis=1))
+    assert (np.abs(t - root) * slope / np.abs(c).max(axis=1)).max() <= bound
+
+
+def test09b_midpoint_error_is_half_the_interval_at_most(mods):
+    mi, dr, cell = mods
+    c, o, d, root, g = single_crossing_cells(500, 12)
+    t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0, method="midpoint")
+    assert np.all(t == 0.5)                   # the middle of [0, 1], whatever the root
+    assert np.abs(t - root).max() <= 0.5
+
+
+@pytest.mark.parametrize("method,finds", [
+    ("marmitt", True), ("schwarze", True), ("linear", False), ("neubauer", False),
+    ("midpoint", False)])
+def test10_double_crossing_by_design(mods, method, finds):
+    """A ray entering and leaving a cell on the same side of the iso-value: the exact
+    methods find the crossing pair, the end-value methods miss it by design."""
+    mi, dr, cell = mods
+    c = corners_of(lambda x, y, z: (x - 0.5) * (y - 0.5))
+    t = cell.intersect_cells(c[None], -0.04, [[0, 1, 0.5]], [[1, -1, 0]], 0.0, 1.0,
+                             method=method)
+    if finds:
+        assert t[0] == pytest.approx(0.3, abs=1e-4)
+    else:
+        assert np.isinf(t[0])
+
+
+def test11_neubauer_converges_with_iterations(mods):
+    """Repeated linear interpolation approaches the root monotonically on a single
+    monotone crossing: more iterations, smaller error (measured medians)."""
+    mi, dr, cell = mods
+    rng = np.random.default_rng(5)
+    n = 2000
+    c = rng.normal(size=(n, 8))
+    o, d = rng.uniform(0, 1, (n, 3)), rng.normal(size=(n, 3))
+    ref = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0, method="marmitt")
+    errs = []
+    for it in (1, 2, 4, 8):
+        t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0, method="neubauer", iterations=it)
+        both = np.isfinite(t) & np.isfinite(ref)
+        errs.append(np.median(np.abs(t - ref)[both]))
+    assert errs[0] > errs[1] > errs[2] > errs[3]
+    assert errs[3] < 1e-3
+
+
+def test12_schwarze_three_roots(mods):
+    """The closed-form solve finds the first of three well-separated roots."""
+    mi, dr, cell = mods
+    c = corners_of(lambda x, y, z: (x - 0.2) * (y - 0.5) * (z - 0.8))
+    t = cell.intersect_cells(c[None], 0.0, [[0, 0, 0]], [[1, 1, 1]], 0.0, 1.0,
+                             method="schwarze")
+    assert t[0] == pytest.approx(0.2, abs=1e-4)
+
+
+def test13_method_parameters(mods):
+    mi, dr, cell = mods
+    from isomitsuba.errors import ParameterError
+    assert cell.make_method("neubauer", iterations=5).iterations == 5
+    assert cell.make_method("schwarze", eps=1e-3).eps == pytest.approx(1e-3)
+    with pytest.raises(ParameterError, match=r'method "linear": unknown parameter\(s\) '
+                                             r'eps; valid: none'):
+        cell.make_method("linear", eps=1e-3)

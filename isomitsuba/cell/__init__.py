@@ -16,10 +16,14 @@ method on a batch of single cells.
 """
 
 from ..errors import ParameterError, check_choice
-from . import marmitt
+from . import interpolation, marmitt, schwarze
 
 METHODS = {
     "marmitt": marmitt.Marmitt,
+    "midpoint": interpolation.Midpoint,
+    "linear": interpolation.Linear,
+    "neubauer": interpolation.Neubauer,
+    "schwarze": schwarze.Schwarze,
 }
 
 NORMALS = ("exact", "grid")

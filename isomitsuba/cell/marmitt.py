@@ -92,7 +92,7 @@ def refine(k, lo, hi, margin=0.0, iterations: int = 8):
         return (v >= lo) & (v <= hi)
 
     x = dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
-    x = dr.select(inside(x), x, 0.5 * (lo + hi))
+    x = dr.select(dr.isfinite(x), dr.clip(x, lo, hi), 0.5 * (lo + hi))
     for _ in range(iterations):
         fx = eval_cubic(k, x)
         below = (fx <= 0) == rising         # the root lies above x
