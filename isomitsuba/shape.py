@@ -36,8 +36,9 @@ directly (no triangle mesh in between).
        discriminant count as zero, relative to their scale. (Default: 1e-5)
    * - normals
      - string
-     - ``exact`` (analytic gradient of the cell's interpolant) or ``grid`` (central
-       differences at vertices, trilinearly interpolated). (Default: ``exact``)
+     - ``exact`` (analytic gradient of the cell's interpolant), ``grid`` (central
+       differences at vertices, trilinearly interpolated) or ``smooth`` (gradient of a
+       virtual voxel centred on the hit). (Default: ``exact``)
    * - traversal
      - string
      - ``dda`` (every cell) or ``macrocell`` (DDA that leaps over empty min-max
@@ -91,7 +92,8 @@ import numpy as np
 
 from .cell import METHODS, NORMALS, make_method
 from .cell.cubic import cubic_coefficients
-from .cell.normals import exact_gradient, interpolated_gradient, vertex_gradients
+from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradients,
+                           virtual_voxel_gradient)
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
 from .traversal.dda import CORNERS, GridBuffers, first_cell, gather, local_origin
@@ -321,6 +323,9 @@ class IsoSurface:
         if self.normals == "grid":
             g = self._corner_gradients(cell, active)
             grad = interpolated_gradient(g, u)
+        elif self.normals == "smooth":
+            grad = virtual_voxel_gradient(lambda q: self._grid.sample(q, active),
+                                          mi.Vector3f(p_grid))
         else:
             grad = exact_gradient(self._grid.corners(cell, self._iso, active), u)
         n = dr.normalize(self._grid_to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))

@@ -26,7 +26,7 @@ METHODS = {
     "schwarze": schwarze.Schwarze,
 }
 
-NORMALS = ("exact", "grid")
+NORMALS = ("exact", "grid", "smooth")
 
 
 def make_method(name: str, **params):

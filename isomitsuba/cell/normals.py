@@ -8,6 +8,10 @@ negates, transforms and normalises it, so that normals face the **lower-value si
 - ``grid``:  central-difference gradients stored at the vertices (one-sided at the
   border), trilinearly interpolated at the hit. Needs a gradient grid (3 floats per
   node), which is built only when this mode is chosen.
+- ``smooth``: the study's "smooth exact" normal: the gradient of a *virtual voxel* of
+  cell size centred on the hit, whose 8 corners are trilinearly interpolated from the
+  grid (corners clamped to the grid box). Continuous across cell faces, unlike
+  ``exact``; no extra storage, 64 gathers per hit instead of 8.
 """
 
 from __future__ import annotations
@@ -43,3 +47,19 @@ def interpolated_gradient(g, u):
          (1 - u[0]) * (1 - u[1]) * u[2],       u[0] * (1 - u[1]) * u[2],
          (1 - u[0]) * u[1] * u[2],             u[0] * u[1] * u[2]]
     return tuple(sum(w[m] * g[m][a] for m in range(8)) for a in range(3))
+
+
+def virtual_voxel_gradient(sample, p):
+    """Gradient at ``p`` of the trilinear interpolant of a unit voxel centred on ``p``,
+    whose corners ``p + (+-1/2, +-1/2, +-1/2)`` take the values ``sample(point)``.
+
+    At the voxel's centre that is the average of the 4 corner differences per axis."""
+    v = {}
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                v[i, j, k] = sample(p + type(p)(i - 0.5, j - 0.5, k - 0.5))
+    gx = 0.25 * sum(v[1, j, k] - v[0, j, k] for j in (0, 1) for k in (0, 1))
+    gy = 0.25 * sum(v[i, 1, k] - v[i, 0, k] for i in (0, 1) for k in (0, 1))
+    gz = 0.25 * sum(v[i, j, 1] - v[i, j, 0] for i in (0, 1) for j in (0, 1))
+    return gx, gy, gz

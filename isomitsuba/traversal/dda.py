@@ -84,6 +84,17 @@ class GridBuffers:
         return (occupied, dr.select(occupied, idx, lo),
                 dr.select(occupied, mi.Vector3i(1), hi - lo))
 
+    def sample(self, p, active):
+        """The trilinear interpolant at grid-space points ``p``, clamped to the grid."""
+        hi = mi.Vector3f([n - 1 for n in self.shape_xyz])
+        p = dr.clip(p, 0, hi)
+        cell = dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(hi) - 1)
+        u = p - mi.Vector3f(cell)
+        c = self.corners(cell, 0, active)
+        x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
+        y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]
+        return dr.lerp(y[0], y[1], u.z)
+
     def corners(self, idx, iso, active):
         """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
         nx, ny, _ = self.shape_xyz

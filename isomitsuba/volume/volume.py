@@ -11,11 +11,24 @@ Conventions (used everywhere in isomitsuba, converted only at boundaries):
   cell-centred, with sample i at ``(i + 1/2) / n``.)
 - "Grid space" (cell units) is the frame where node ``(i, j, k)`` sits at point
   ``(i, j, k)``: ``p_grid = (p_world_local - origin) / spacing``.
+
+Placement (grid space -> object space), :meth:`Volume.grid_to_object`:
+
+- ``to_object is None`` (the axis-aligned case): ``translate(origin) @ scale(spacing)``.
+- ``to_object`` a 4x4 float64 affine: used as is, for grids that spacing and origin
+  cannot place -- rotated, sheared or mirrored axes (a NIfTI affine, DICOM orientation
+  cosines, NRRD space directions). It maps homogeneous grid points ``(i, j, k, 1)``
+  (point order: ``i`` indexes X, the *last* tensor axis) to object space. ``spacing``
+  and ``origin`` are then *derived* from it: the lengths of its three columns (the
+  step between neighbouring nodes along each grid axis) and its translation (node
+  ``(0, 0, 0)``). An affine that is axis-aligned with a positive diagonal is stored as
+  plain spacing/origin (``to_object`` becomes ``None``), so both forms compare alike.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -23,6 +36,9 @@ from ..errors import ParameterError, VolumeDataError
 
 # Refuse volumes beyond this many samples before allocating (4 GiB of float32).
 MAX_SAMPLES = 1 << 30
+# A to_object whose axes are closer to coplanar than this (|det| / product of the
+# column lengths, 1 for orthogonal axes) is refused: rays could not be mapped into it.
+MIN_AXIS_INDEPENDENCE = 1e-6
 
 
 def _triple(name: str, value, *, positive: bool) -> tuple[float, float, float]:
@@ -38,6 +54,39 @@ def _triple(name: str, value, *, positive: bool) -> tuple[float, float, float]:
     return tuple(float(v) for v in arr)
 
 
+def _affine(value) -> np.ndarray:
+    """Validate a grid -> object affine: 4x4, finite, bottom row (0, 0, 0, 1), axes
+    independent. Returns a read-only float64 copy."""
+    try:
+        m = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise VolumeDataError(f"to_object must be a 4x4 array of numbers: {e}") from e
+    if m.shape != (4, 4):
+        raise VolumeDataError(f"to_object must be a 4x4 affine matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise VolumeDataError(f"to_object must be finite, got\n{m}")
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise VolumeDataError(
+            f"to_object must be affine: expected bottom row (0, 0, 0, 1), found "
+            f"{tuple(m[3].tolist())}")
+    lengths = np.linalg.norm(m[:3, :3], axis=0)
+    independence = (abs(np.linalg.det(m[:3, :3])) / np.prod(lengths)
+                    if np.all(lengths > 0) else 0.0)
+    if not independence > MIN_AXIS_INDEPENDENCE:
+        raise VolumeDataError(
+            f"to_object must map the grid axes to independent directions: expected "
+            f"|det| / (product of column lengths) > {MIN_AXIS_INDEPENDENCE}, found "
+            f"{independence:.3g} (column lengths {tuple(lengths.tolist())})")
+    m.setflags(write=False)
+    return m
+
+
+def _is_axis_aligned(m: np.ndarray) -> bool:
+    """Whether an affine is exactly ``translate @ scale`` with positive scales."""
+    lin = m[:3, :3]
+    return bool(np.all(np.diag(lin) > 0) and np.count_nonzero(lin - np.diag(np.diag(lin))) == 0)
+
+
 @dataclass(frozen=True, eq=False)
 class Volume:
     """Scalar samples on a node-centred grid (see the module docstring for conventions).
@@ -46,15 +95,28 @@ class Volume:
     ----------
     data : array_like, shape (nz, ny, nx)
         Samples in tensor order (Z, Y, X); converted to C-contiguous float32.
-    spacing : float or (sx, sy, sz)
-        Distance between neighbouring nodes along X, Y, Z (world units). Default 1.
-    origin : (ox, oy, oz)
-        Position of node (0, 0, 0). Default (0, 0, 0).
+    spacing : float or (sx, sy, sz), optional
+        Distance between neighbouring nodes along X, Y, Z (world units). Default 1, or
+        derived from ``to_object`` when that is given.
+    origin : (ox, oy, oz), optional
+        Position of node (0, 0, 0). Default (0, 0, 0), or derived from ``to_object``.
+    to_object : (4, 4) array_like or None
+        Grid -> object affine for axes that spacing and origin cannot express (rotated,
+        sheared, mirrored). ``spacing`` / ``origin``, if also given, must agree with it.
+        Default None: ``translate(origin) @ scale(spacing)``.
+
+    Outcomes for awkward data (see ``docs/volumes.md``): NaN/inf samples, fewer than 2
+    samples along an axis, more than :attr:`MAX_SAMPLES` samples are refused
+    (:class:`VolumeDataError`); a constant volume is a valid ``Volume``, but
+    :meth:`check_iso` refuses every iso-value for it (no surface exists).
     """
 
     data: np.ndarray
-    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    spacing: tuple[float, float, float] | float | None = None
+    origin: tuple[float, float, float] | float | None = None
+    to_object: np.ndarray | None = None
+
+    MAX_SAMPLES: ClassVar[int] = MAX_SAMPLES
 
     def __post_init__(self):
         arr = np.asarray(self.data)
@@ -71,19 +133,47 @@ class Volume:
                 f"volume of {arr.size} samples exceeds the limit of {MAX_SAMPLES}")
         if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
             raise VolumeDataError(f"volume data must be numeric, got dtype {arr.dtype}")
-        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        if np.iscomplexobj(arr):
+            raise VolumeDataError(f"volume data must be real, got dtype {arr.dtype}")
+        with np.errstate(over="ignore"):  # float64 beyond float32's range -> inf, below
+            arr = np.ascontiguousarray(arr, dtype=np.float32)
         bad = ~np.isfinite(arr)
         if bad.any():
             k, j, i = np.argwhere(bad)[0]
             raise VolumeDataError(
                 f"volume contains {int(bad.sum())} NaN/inf samples (first at "
-                f"x={i}, y={j}, z={k}: {arr[k, j, i]}); clean the data first")
+                f"x={i}, y={j}, z={k}: {arr[k, j, i]}); clean the data first (values beyond "
+                f"float32's range count as inf)")
         arr.setflags(write=False)
         object.__setattr__(self, "data", arr)
         # Cached: iso-value checks (every set_iso) must not rescan the samples
         object.__setattr__(self, "_range", (float(arr.min()), float(arr.max())))
-        object.__setattr__(self, "spacing", _triple("spacing", self.spacing, positive=True))
-        object.__setattr__(self, "origin", _triple("origin", self.origin, positive=False))
+        self._set_geometry()
+
+    def _set_geometry(self):
+        """Validate spacing / origin / to_object and store them in normal form."""
+        if self.to_object is None:
+            spacing = _triple("spacing", 1.0 if self.spacing is None else self.spacing,
+                              positive=True)
+            origin = _triple("origin", 0.0 if self.origin is None else self.origin,
+                             positive=False)
+            object.__setattr__(self, "spacing", spacing)
+            object.__setattr__(self, "origin", origin)
+            return
+        m = _affine(self.to_object)
+        derived = {"spacing": tuple(float(v) for v in np.linalg.norm(m[:3, :3], axis=0)),
+                   "origin": tuple(float(v) for v in m[:3, 3])}
+        for name, value in derived.items():
+            given = getattr(self, name)
+            if given is not None:
+                given = _triple(name, given, positive=name == "spacing")
+                if not np.allclose(given, value, rtol=1e-9, atol=1e-12):
+                    raise VolumeDataError(
+                        f"{name} {given} disagrees with to_object, whose "
+                        f"{'column lengths' if name == 'spacing' else 'translation'} "
+                        f"are {value}: give one or the other")
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "to_object", None if _is_axis_aligned(m) else m)
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -99,7 +189,8 @@ class Volume:
 
     @property
     def extent(self) -> tuple[float, float, float]:
-        """World-space size of the grid along (X, Y, Z)."""
+        """Length of the grid's edges along its (X, Y, Z) axes, in object units
+        (the box's size when ``to_object`` is None)."""
         return tuple(c * s for c, s in zip(self.cells_xyz, self.spacing))
 
     @property
@@ -107,22 +198,58 @@ class Volume:
         """(min, max) of the samples."""
         return self._range
 
+    def grid_to_object(self) -> np.ndarray:
+        """The 4x4 float64 grid -> object affine (a fresh, writable copy).
+
+        ``to_object`` when set, else ``translate(origin) @ scale(spacing)``. Column c
+        (c = 0, 1, 2 for X, Y, Z) is the step between neighbouring nodes along that
+        grid axis; column 3 is the position of node (0, 0, 0).
+        """
+        if self.to_object is not None:
+            return np.array(self.to_object, dtype=np.float64)
+        m = np.diag([*self.spacing, 1.0])
+        m[:3, 3] = self.origin
+        return m
+
+    def with_geometry(self, *, spacing=None, origin=None) -> "Volume":
+        """A copy with new spacing and/or origin (None keeps the current value).
+
+        The grid axes keep their directions: with a general ``to_object`` its columns
+        are rescaled to the new lengths and its translation replaced.
+        """
+        if spacing is None and origin is None:
+            return self
+        spacing = self.spacing if spacing is None else _triple("spacing", spacing,
+                                                               positive=True)
+        origin = self.origin if origin is None else _triple("origin", origin,
+                                                            positive=False)
+        if self.to_object is None:
+            return Volume(self.data, spacing=spacing, origin=origin)
+        m = self.grid_to_object()
+        m[:3, :3] *= np.asarray(spacing) / np.asarray(self.spacing)
+        m[:3, 3] = origin
+        return Volume(self.data, to_object=m)
+
     # ---------------------------------------------------------------- iso-value
     def check_iso(self, iso: float) -> float:
         """Return ``iso`` as a float if it lies strictly inside the data range.
 
         An iso-value at or outside ``[min, max]`` defines no surface (or only a
-        degenerate one); that is almost always a mistake, so it is refused.
+        degenerate one); that is almost always a mistake, so it is refused. For a
+        constant volume (min == max) every iso-value is refused.
         """
         iso = float(iso)
         lo, hi = self.value_range
         if not np.isfinite(iso) or not (lo < iso < hi):
             raise ParameterError(
                 f"iso-value {iso} must lie strictly within the volume's data range "
-                f"({lo}, {hi})")
+                f"({lo}, {hi})" + ("; this volume is constant, so it has no iso-surface"
+                                   if lo == hi else ""))
         return iso
 
     def __repr__(self) -> str:
         lo, hi = self.value_range
+        place = ("" if self.to_object is None else
+                 f", to_object={np.array2string(self.to_object, separator=', ')}")
         return (f"Volume(shape_xyz={self.shape_xyz}, spacing={self.spacing}, "
-                f"origin={self.origin}, range=[{lo:g}, {hi:g}])")
+                f"origin={self.origin}{place}, range=[{lo:g}, {hi:g}])")
