@@ -41,14 +41,26 @@ directly (no triangle mesh in between).
        virtual voxel centred on the hit). (Default: ``exact``)
    * - traversal
      - string
-     - ``dda`` (every cell) or ``macrocell`` (DDA that leaps over empty min-max
-       bricks).
+     - ``dda`` (every cell), ``macrocell`` (DDA that leaps over empty min-max
+       bricks), ``octree`` (min-max octree of ``depth`` levels), ``nested`` (nested
+       min-max grids with refinement ``factors``), ``march`` (the study's stepping ray,
+       fixed ``step``).
        (Default: ``macrocell``)
    * - brick
      - integer
      - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
        cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
        (Default: 2, the fastest on BrainSmall in ``scripts/bench_core.py``)
+   * - depth
+     - integer
+     - ``octree`` only: levels below the root, nodes of 2^depth ... 2 cells. (Default: 4)
+   * - factors
+     - string
+     - ``nested`` only: refinement factor of each level, coarsest first, powers of two
+       (``"4,4"``: grids of 16^3- and 4^3-cell bricks). (Default: ``"4,4"``)
+   * - step
+     - float
+     - ``march`` only: sampling step in cells. (Default: 0.5)
    * - to_world
      - transform
      - Object-to-world transform. Object space is the volume's own frame: node
@@ -96,15 +108,16 @@ from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradien
                            virtual_voxel_gradient)
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, GridBuffers, first_cell, gather, local_origin
+from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather, local_origin
 from .traversal.macrocell import brick_minmax, empty_distance
+from .traversal.march import first_segment, place_hit
 from .volume import Volume, read_volume
 
-TRAVERSALS = ("macrocell", "dda")
+TRAVERSALS = ("macrocell", "dda", "octree", "nested", "march")
 # Parameters of the intersection methods, accepted where the chosen method has them
 METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
-              "brick", "to_world") + METHOD_PARAMETERS
+              "brick", "depth", "factors", "step", "to_world") + METHOD_PARAMETERS
 
 
 DEFAULT_BRICK = 2
@@ -119,6 +132,25 @@ def _parse_brick(value) -> int:
     if brick < 2 or brick & (brick - 1) or str(value).strip() != str(brick):
         raise ParameterError(f'isosurface: brick must be a power of two >= 2, got "{value}"')
     return brick
+
+
+def _pyramid_sizes(traversal, depth, factors) -> tuple:
+    """Brick sizes (cells per edge, coarsest first) of the octree / nested grids."""
+    if traversal == "octree":
+        depth = int(depth)
+        if not 1 <= depth <= 10:
+            raise ParameterError(f"isosurface: depth must be in 1..10, got {depth}")
+        return tuple(2 ** level for level in range(depth, 0, -1))
+    if traversal == "nested":
+        try:
+            f = [int(v) for v in str(factors).split(",")]
+        except ValueError:
+            f = []
+        if not f or any(v < 2 or v & (v - 1) for v in f):
+            raise ParameterError(f'isosurface: factors must be powers of two >= 2 '
+                                 f'separated by commas (e.g. "4,4"), got "{factors}"')
+        return tuple(int(np.prod(f[i:])) for i in range(len(f)))
+    return ()
 
 
 def _get(props, name, default=None):
@@ -182,6 +214,12 @@ class IsoSurface:
                                       TRAVERSALS)
         brick = _parse_brick(_get(props, "brick", DEFAULT_BRICK))
         self.brick = brick if self.traversal == "macrocell" else 0
+        self.pyramid = _pyramid_sizes(self.traversal, _get(props, "depth", 4),
+                                      _get(props, "factors", "4,4"))
+        self.step = float(_get(props, "step", 0.5))
+        if not 1e-3 <= self.step <= 100:
+            raise ParameterError(f"isosurface: step must be in [0.001, 100] cells, got "
+                                 f"{self.step}")
         lo, hi = self.volume.value_range
         iso = self.volume.check_iso(0.5 * (lo + hi) if _get(props, "iso") is None
                                     else _get(props, "iso"))
@@ -217,9 +255,14 @@ class IsoSurface:
             # derived from them per iso-value (set_iso)
             self._brick_min, self._brick_max = brick_minmax(v, self.brick)
             grid.brick, grid.bricks_xyz = self.brick, self._brick_min.shape[::-1]
+        levels = []
+        for size in self.pyramid:
+            mins, maxs = brick_minmax(v, size)
+            levels.append(BrickLevel(size, _buffer(mins), _buffer(maxs), mins.shape[::-1]))
+        grid.levels = tuple(levels)
         if self.normals == "grid":
             grid.gradients = _buffer(vertex_gradients(v))
-        dr.eval(grid.values, grid.gradients)
+        dr.eval(grid.values, grid.gradients, [(l.mins, l.maxs) for l in levels])
         return grid
 
     @property
@@ -282,29 +325,43 @@ class IsoSurface:
         # ---- Traverse in float32 from the entry point, bracketing the first root ...
         o_e64 = dr.fma(d64, t_near, o64)
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
-        hit = first_cell(self._grid, o_e, d, mi.Float(t_far - t_near), self._iso,
-                         self._bracket, active)
-
-        # ---- ... and refine it once per ray, on the cubic of a float64-exact origin
-        c = self._grid.corners(hit.cell, self._iso, hit.found)
-        s_cell = mi.Float64(hit.s_cell)
-        origin = mi.Vector3f(dr.fma(d64, s_cell, o_e64) - mi.Vector3d(hit.cell))
-        k = cubic_coefficients(c, origin, d)
-        # The loop's float32 origin is off by ~1e-6 cells: widen its bracket a little
-        margin = 1e-4 * dr.rcp(dr.norm(d))
-        sigma = self._refine(k, hit.lo, hit.hi, margin)
-        t = mi.Float(t_near + (s_cell + mi.Float64(sigma)))
-        found = hit.found & (t <= ray.maxt)
+        if self.traversal == "march":
+            found, cell, sigma = self._march(o_e, d, mi.Float(t_far - t_near), active)
+            t = mi.Float(t_near + mi.Float64(sigma))
+        else:
+            hit = first_cell(self._grid, o_e, d, mi.Float(t_far - t_near), self._iso,
+                             self._bracket, active)
+            # ---- ... and refine it once per ray, on the cubic of a float64-exact origin
+            c = self._grid.corners(hit.cell, self._iso, hit.found)
+            s_cell = mi.Float64(hit.s_cell)
+            origin = mi.Vector3f(dr.fma(d64, s_cell, o_e64) - mi.Vector3d(hit.cell))
+            k = cubic_coefficients(c, origin, d)
+            # The loop's float32 origin is off by ~1e-6 cells: widen its bracket a little
+            margin = 1e-4 * dr.rcp(dr.norm(d))
+            sigma = self._refine(k, hit.lo, hit.hi, margin)
+            t = mi.Float(t_near + (s_cell + mi.Float64(sigma)))
+            found, cell = hit.found, hit.cell
+        found &= t <= ray.maxt
 
         pi = dr.zeros(mi.PreliminaryIntersection3f)
         pi.valid = found
         pi.t = dr.select(found, t, dr.inf)
-        pi.prim_index = dr.select(found, self._grid.node_index(hit.cell), 0)
+        pi.prim_index = dr.select(found, self._grid.node_index(cell), 0)
         if dr.is_jit_v(mi.Float):
             pi.shape = dr.select(found, self._shape_ptr, self._no_shape)
         elif found and self._shape_ptr is not None:
             pi.shape = self._shape_ptr
         return pi
+
+    def _march(self, o, d, s_end, active):
+        """The stepping-ray traversal: (found, cell, s) from the grid entry ``o``."""
+        step = self.step * dr.rcp(dr.norm(d))            # cells -> ray parameter
+        found, lo, hi, f_lo, f_hi, _ = first_segment(self._grid, o, d, s_end, self._iso,
+                                                     step, active)
+        s = place_hit(self._grid, o, d, self._iso, self.method, lo, hi, f_lo, f_hi, found)
+        cells = mi.Vector3i([n - 2 for n in self.volume.shape_xyz])
+        cell = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s, o))), 0, cells)
+        return found, cell, s
 
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active

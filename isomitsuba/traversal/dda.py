@@ -41,6 +41,17 @@ def gather(source, index, active, dtype=None):
 
 
 @dataclass
+class BrickLevel:
+    """One level of a min-max pyramid (octree / nested grids): ``size`` cells per brick
+    edge (a power of two), bounds flat in (Mz, My, Mx) order over ``dims_xyz`` bricks.
+    Compared with the iso-value in the kernel, so nothing depends on it."""
+    size: int
+    mins: object
+    maxs: object
+    dims_xyz: tuple
+
+
+@dataclass
 class GridBuffers:
     """Dr.Jit-side data of one grid, as the traversal and the cell tests read it.
 
@@ -60,16 +71,20 @@ class GridBuffers:
     distance: object = None
     bricks_xyz: tuple = (1, 1, 1)
     gradients: object = None     # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
+    levels: tuple = ()           # min-max pyramid, coarsest first (octree / nested only)
 
     def node_index(self, idx):
         nx, ny, _ = self.shape_xyz
         return mi.UInt32(idx.x) + nx * (mi.UInt32(idx.y) + ny * mi.UInt32(idx.z))
 
-    def box(self, idx, active):
+    def box(self, idx, iso, active):
         """The box the traversal looks at for cell ``idx``: ``(occupied, lo, size)``,
         with ``lo`` and ``size`` in cells per axis. That is the cell itself where its
         brick may hold the iso-value, else the cube of bricks within Chebyshev distance
-        ``D - 1`` of its brick (all empty), clipped to the grid."""
+        ``D - 1`` of its brick (all empty), clipped to the grid; with a min-max pyramid,
+        the coarsest empty node around the cell."""
+        if self.levels:
+            return self._pyramid_box(idx, iso, active)
         if not self.brick:
             return mi.Bool(True), idx, mi.Vector3i(1)
         shift = self.brick.bit_length() - 1
@@ -83,6 +98,23 @@ class GridBuffers:
         hi = dr.minimum((m + dist) << shift, cells)
         return (occupied, dr.select(occupied, idx, lo),
                 dr.select(occupied, mi.Vector3i(1), hi - lo))
+
+    def _pyramid_box(self, idx, iso, active):
+        """Octree / nested grids without a stack: every step looks the cell up in every
+        level and takes the coarsest node whose [min, max] misses the iso-value (a
+        restart from the root, instead of the study's local rays into the children)."""
+        occupied, box_lo, box_size = mi.Bool(True), idx, mi.Vector3i(1)
+        for level in reversed(self.levels):          # fine to coarse: coarse wins
+            shift = level.size.bit_length() - 1
+            bx, by, _ = level.dims_xyz
+            m = idx >> shift
+            b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+            full = ((gather(level.mins, b, active) <= iso) &
+                    (gather(level.maxs, b, active) >= iso))
+            box_lo = dr.select(full, box_lo, m << shift)
+            box_size = dr.select(full, box_size, mi.Vector3i(level.size))
+            occupied &= full
+        return occupied, box_lo, box_size
 
     def sample(self, p, active):
         """The trilinear interpolant at grid-space points ``p``, clamped to the grid."""
@@ -152,7 +184,7 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
 
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
         # ---- Which box to look at: the cell, or the empty cube of bricks around it
-        occupied, box_lo, box_size = grid.box(idx, active)
+        occupied, box_lo, box_size = grid.box(idx, iso, active)
 
         # ---- Where the ray leaves the box
         bound = mi.Vector3f(box_lo + dr.select(pos, box_size, mi.Vector3i(0)))

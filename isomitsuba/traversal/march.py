@@ -1,0 +1,75 @@
+"""The study's "stepping ray": sample the field at a fixed step, stop at a sign change.
+
+The ray (grid space, re-based at its grid entry, ``s`` in ``[0, s_end]``) samples the
+trilinear field every ``step`` cells; the first pair of samples whose values bracket the
+iso-value is the hit segment. Inside it the hit is placed by the chosen method's rule:
+the segment's middle (``midpoint``), one linear interpolation (``linear``), or a root of
+the field along the segment (every other method: Illinois regula falsi on trilinear
+samples, which converges to *a* root of the segment, the first one unless two crossings
+lie within one step).
+
+By design this misses crossing pairs closer than a step (the ray steps over thin
+features: the study's "dots on the iso-surface"), so it is not a first-hit exact
+traversal; its cost falls as ``1 / step``.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from ..cell.marmitt import _brackets
+
+
+@dr.syntax
+def first_segment(grid, o, d, s_end, iso, step, active):
+    """First segment ``[lo, hi]`` (ray parameter) whose end samples bracket ``iso``.
+
+    Returns ``(found, lo, hi, f_lo, f_hi, steps)``; ``step`` is in ray-parameter units.
+    """
+    # ------------------------- Loop state -------------------------
+    s = mi.Float(0)                          # current sample
+    f_s = grid.sample(o, active) - iso       # field at s, minus iso
+    found = mi.Bool(False)
+    lo = mi.Float(0)                         # hit segment and its end values
+    hi = mi.Float(0)
+    f_lo = mi.Float(0)
+    f_hi = mi.Float(0)
+    steps = mi.UInt32(0)
+    active = mi.Bool(active)
+
+    while dr.hint(active, label="isosurface_march"):
+        s_next = dr.minimum(s + step, s_end)
+        f_next = grid.sample(dr.fma(d, s_next, o), active) - iso
+        hit = active & _brackets(f_s, f_next)
+        found |= hit
+        lo, hi = dr.select(hit, s, lo), dr.select(hit, s_next, hi)
+        f_lo, f_hi = dr.select(hit, f_s, f_lo), dr.select(hit, f_next, f_hi)
+        s, f_s = s_next, f_next
+        steps += 1
+        active &= (hit == False) & (s < s_end)  # noqa: E712
+
+    return found, lo, hi, f_lo, f_hi, steps
+
+
+def place_hit(grid, o, d, iso, method, lo, hi, f_lo, f_hi, active, iterations=16):
+    """The hit inside a bracketing segment, by the method's rule (see module doc)."""
+    if method == "midpoint":
+        return 0.5 * (lo + hi)
+    secant = lambda: dr.clip(dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo), lo, hi)
+    x = dr.select(f_hi == f_lo, 0.5 * (lo + hi), secant())
+    if method == "linear":
+        return x
+    # Illinois: regula falsi that halves the stale end's value, so it cannot stall
+    side = mi.Int32(0)
+    for _ in range(iterations):              # a small fixed count, unrolled
+        fx = grid.sample(dr.fma(d, x, o), active) - iso
+        same_lo = (fx <= 0) == (f_lo <= 0)
+        lo, f_lo = dr.select(same_lo, x, lo), dr.select(same_lo, fx, f_lo)
+        hi, f_hi = dr.select(same_lo, hi, x), dr.select(same_lo, f_hi, fx)
+        f_hi = dr.select(same_lo & (side == 1), 0.5 * f_hi, f_hi)
+        f_lo = dr.select(~same_lo & (side == -1), 0.5 * f_lo, f_lo)
+        side = dr.select(same_lo, mi.Int32(1), mi.Int32(-1))
+        xn = dr.select(f_hi == f_lo, 0.5 * (lo + hi), secant())
+        x = dr.select(fx == 0, x, xn)
+    return x

@@ -1,0 +1,171 @@
+"""Helpers shared by the readers: optional libraries, size checks, bounded reads.
+
+Every reader follows one order: parse and check the header, check that the file holds
+exactly the bytes the header implies (or, for compressed data, decompress no more
+than that), and only then allocate. These helpers keep the messages alike.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from contextlib import contextmanager
+from typing import Iterator
+
+import numpy as np
+
+from ..errors import VolumeDataError, VolumeFormatError
+from .volume import MAX_SAMPLES, Volume
+
+# Decompressed data are produced in chunks of at most this many bytes.
+_CHUNK = 1 << 20
+
+
+class MissingReaderError(VolumeFormatError, ImportError):
+    """The library a volume format needs is not installed (an optional extra).
+
+    Both a :class:`VolumeFormatError` (the file was refused) and an
+    :class:`ImportError` (what is missing is a module).
+    """
+
+
+def require(module: str, *, package: str, extra: str, what: str):
+    """Import ``module`` or raise :class:`MissingReaderError` naming the extra."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise MissingReaderError(
+            f"reading {what} needs the Python package {package!r}, which is not "
+            f"installed: pip install 'isomitsuba[{extra}]' (or pip install {package})"
+        ) from e
+
+
+def check_samples(path, shape, what: str, axes: str = "X, Y, Z") -> int:
+    """Refuse a shape with a non-positive axis or more than MAX_SAMPLES samples; return
+    the number of samples. ``axes`` names the order of ``shape`` in messages.
+
+    Python integers throughout: no overflow, whatever the header claims.
+    """
+    shape = tuple(int(n) for n in shape)
+    if min(shape) < 1:
+        raise VolumeFormatError(
+            f"{path}: invalid {what} dimensions: expected >= 1 sample on every axis "
+            f"({axes}), found {shape}")
+    count = 1
+    for n in shape:
+        count *= n
+    if count > MAX_SAMPLES:
+        raise VolumeDataError(
+            f"{path}: {what} dimensions {shape} ({axes}) give {count} samples, more "
+            f"than the limit of {MAX_SAMPLES}; crop or downsample it first")
+    return count
+
+
+def check_size(path, *, expected: int, found: int, what: str, trailing_ok=False):
+    """Refuse a file (or data block) whose size is not the one its header implies."""
+    if found < expected:
+        raise VolumeFormatError(
+            f"{path}: truncated {what}: expected {expected} bytes, found {found}")
+    if found > expected and not trailing_ok:
+        raise VolumeFormatError(
+            f"{path}: {what} is {found - expected} bytes too long: expected {expected} "
+            f"bytes, found {found} (does the header under-state the dimensions or the "
+            f"sample type?)")
+
+
+def regular_file_size(path) -> int:
+    """Size of a regular file; devices, pipes and directories are refused (reading
+    ``/dev/zero`` would never end)."""
+    st = os.stat(path)
+    if not os.path.isfile(path):
+        raise VolumeFormatError(f"{path}: not a regular file (mode {st.st_mode:o})")
+    return st.st_size
+
+
+def decompress(path, fileobj, encoding: str, n_bytes: int) -> bytes:
+    """Exactly ``n_bytes`` decompressed from ``fileobj`` ('gzip' or 'bzip2').
+
+    The decompressor is never asked for more than the bytes still missing, so a
+    compression bomb costs at most ``n_bytes`` (which the caller has bounded).
+    """
+    import bz2
+    import zlib
+    if encoding == "gzip":
+        dec = zlib.decompressobj(zlib.MAX_WBITS | 32)  # gzip or zlib header
+    elif encoding == "bzip2":
+        dec = bz2.BZ2Decompressor()
+    else:
+        raise ValueError(f"unknown encoding {encoding!r}")
+    out = bytearray()
+    pending = b""
+    try:
+        while len(out) < n_bytes:
+            if not pending:
+                if getattr(dec, "eof", False):
+                    break
+                pending = fileobj.read(_CHUNK)
+                if not pending:
+                    break
+            want = min(_CHUNK, n_bytes - len(out))
+            if isinstance(dec, bz2.BZ2Decompressor):
+                out += dec.decompress(pending, max_length=want)
+                pending = b""  # the decompressor keeps what it did not consume
+                while len(out) < n_bytes and not dec.eof and not dec.needs_input:
+                    out += dec.decompress(b"", max_length=min(_CHUNK, n_bytes - len(out)))
+            else:
+                out += dec.decompress(pending, want)
+                pending = dec.unconsumed_tail
+                if dec.eof:
+                    break
+    except (zlib.error, OSError, EOFError, ValueError) as e:
+        raise VolumeFormatError(f"{path}: corrupt {encoding} data: {e}") from e
+    if len(out) < n_bytes:
+        raise VolumeFormatError(
+            f"{path}: truncated {encoding} data: expected {n_bytes} bytes after "
+            f"decompression, found {len(out)}")
+    return bytes(out)
+
+
+@contextmanager
+def naming(path) -> Iterator[None]:
+    """Prefix a :class:`VolumeDataError` raised inside with the file's path."""
+    try:
+        yield
+    except VolumeDataError as e:
+        if str(e).startswith(f"{path}:"):
+            raise
+        raise VolumeDataError(f"{path}: {e}") from e
+
+
+def make_volume(path, data: np.ndarray, **geometry) -> Volume:
+    """``Volume(data, **geometry)``, with the path in any error."""
+    with naming(path):
+        return Volume(data, **geometry)
+
+
+def select_channel(path, data: np.ndarray, axis: int, channel: int | None,
+                   what: str) -> np.ndarray:
+    """Drop the non-spatial ``axis`` of ``data``: squeeze it when it has size 1, else
+    take ``channel`` (refusing multi-channel data when that is None)."""
+    n = data.shape[axis]
+    if channel is None:
+        if n == 1:
+            return np.take(data, 0, axis=axis)
+        raise VolumeDataError(
+            f"{path}: {what} has {n} channels (a non-spatial axis of size {n}); "
+            f"isomitsuba needs a scalar field: pass channel=0..{n - 1} to read one")
+    if isinstance(channel, bool) or not isinstance(channel, (int, np.integer)):
+        raise VolumeFormatError(f"{path}: channel must be an integer, got {channel!r}")
+    if not 0 <= channel < n:
+        raise VolumeDataError(
+            f"{path}: channel {channel} out of range: {what} has {n} channels "
+            f"(0..{n - 1})")
+    return np.take(data, int(channel), axis=axis)
+
+
+def no_channels(path, channel, what: str) -> None:
+    """Refuse ``channel`` for data that turned out to have none."""
+    if channel is not None and channel != 0:
+        raise VolumeDataError(
+            f"{path}: channel {channel} requested, but {what} is a single scalar field "
+            f"(only channel 0 exists)")

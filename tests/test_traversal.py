@@ -1,0 +1,98 @@
+"""Every traversal against 'dda' with 'marmitt' (which visits every cell), on random
+rays through BrainSmall, and the traversal options' validation.
+
+Empty-space skipping (macrocell, octree, nested) must not change the first hit: the
+results are compared bit for bit. The stepping ray ('march') is not first-hit exact by
+design: it may step over a crossing pair closer than a step; its hits are checked to be
+roots, and its misses to be such pairs (the reference has a hit there, but the field has
+the same sign at both ends of every step)."""
+
+import numpy as np
+import pytest
+
+import isomitsuba
+from isomitsuba.data import brainsmall_path
+from isomitsuba.errors import ParameterError
+from isomitsuba.reference import trilinear
+
+
+@pytest.fixture(scope="module")
+def setup():
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import mitsuba as mi
+    from isomitsuba.shape import IsoSurface
+    rng = np.random.default_rng(4)
+    centre = np.array([63.5, 63.5, 41.5])
+    u = rng.normal(size=(5000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = (centre + 150 * u).astype(np.float32)
+    d = (centre + rng.uniform(-50, 50, (5000, 3)) - o).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+
+    def trace(**kw):
+        iso = IsoSurface({"filename": brainsmall_path(), "iso": 65.5, **kw})
+        return np.array(iso.ray_intersect_preliminary(ray).t, np.float64), iso
+
+    base, iso = trace(traversal="dda")
+    return trace, base, o.astype(np.float64), d.astype(np.float64), iso.volume.data
+
+
+@pytest.mark.parametrize("kw", [
+    dict(traversal="macrocell"), dict(traversal="macrocell", brick=8),
+    dict(traversal="octree"), dict(traversal="octree", depth=2),
+    dict(traversal="octree", depth=7), dict(traversal="nested"),
+    dict(traversal="nested", factors="8,2"), dict(traversal="nested", factors="2,2,2")])
+def test01_skipping_does_not_change_the_first_hit(setup, kw):
+    trace, base, o, d, values = setup
+    t, _ = trace(**kw)
+    assert np.isfinite(base).sum() > 2000
+    assert np.array_equal(np.isfinite(t), np.isfinite(base))
+    fin = np.isfinite(t)
+    assert np.array_equal(t[fin], base[fin])
+
+
+@pytest.mark.parametrize("step", [0.25, 1.0])
+def test02_march_hits_are_roots_and_misses_are_thin(setup, step):
+    trace, base, o, d, values = setup
+    t, _ = trace(traversal="march", step=step)
+    hit = np.isfinite(t)
+    # Every reported hit lies on the surface (field within float32 rounding of iso)
+    f = trilinear(values, o[hit] + t[hit, None] * d[hit]) - 65.5
+    assert np.abs(f).max() < 1e-2
+    # It is never *before* the true first hit (it samples the same field)
+    assert (t[hit & np.isfinite(base)] >= base[hit & np.isfinite(base)] - 1e-4).all()
+    # No hit where there is none
+    assert not (hit & ~np.isfinite(base)).any()
+    # Misses and late hits happen where a crossing pair fits between two samples: the
+    # field at the sample before and after the true hit has the same sign
+    lost = np.isfinite(base) & (~hit | (t > base + 1e-3))
+    if lost.any():
+        h = step / np.linalg.norm(d[lost], axis=1)
+        before = trilinear(values, o[lost] + (base[lost] - h)[:, None] * d[lost]) - 65.5
+        after = trilinear(values, o[lost] + (base[lost] + h)[:, None] * d[lost]) - 65.5
+        assert np.mean(np.sign(before) == np.sign(after)) > 0.9
+    print(f"march step {step}: {lost.sum()} of {np.isfinite(base).sum()} first hits "
+          f"lost or late")
+
+
+def test03_march_loses_fewer_hits_with_smaller_steps(setup):
+    trace, base, o, d, values = setup
+    lost = []
+    for step in (2.0, 0.5, 0.125):
+        t, _ = trace(traversal="march", step=step)
+        lost.append(int(np.sum(np.isfinite(base) & ~(np.abs(t - base) < 1e-3))))
+    assert lost[0] > lost[1] > lost[2]
+
+
+@pytest.mark.parametrize("kw,pattern", [
+    (dict(traversal="kdtree"), r'Invalid traversal "kdtree", must be one of: macrocell, '
+                               r'dda, octree, nested, march'),
+    (dict(traversal="octree", depth=0), r"depth must be in 1..10, got 0"),
+    (dict(traversal="nested", factors="3,2"), r'factors must be powers of two >= 2 '
+                                              r'separated by commas \(e\.g\. "4,4"\), got "3,2"'),
+    (dict(traversal="march", step=0.0), r"step must be in \[0\.001, 100\] cells, got 0\.0"),
+])
+def test04_validation(setup, kw, pattern):
+    trace, *_ = setup
+    with pytest.raises(ParameterError, match=pattern):
+        trace(**kw)
