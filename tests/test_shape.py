@@ -734,7 +734,7 @@ def test17_unknown_parameter(mods):
     # Through the plugin system (Mitsuba wraps it in a RuntimeError) and directly
     with pytest.raises(RuntimeError, match=r'unknown parameter "isovalue".*valid parameters: '
                        r'filename, data, iso, spacing, method, normals, traversal, brick, '
-                       r'to_world'):
+                       r'depth, factors, step, to_world, eps, iterations and a nested <bsdf>'):
         load(mi, data=tensor, isovalue=0.5)
     from isomitsuba.errors import ParameterError
     with pytest.raises(ParameterError, match=r'unknown parameter "isovalue".*valid '
@@ -743,9 +743,9 @@ def test17_unknown_parameter(mods):
 
 
 @pytest.mark.parametrize("name,value,valid", [
-    ("method", "newton", r"marmitt"),
-    ("normals", "central", r"exact, grid"),
-    ("traversal", "octree", r"macrocell, dda"),
+    ("method", "newton", r"marmitt, midpoint, linear, neubauer, schwarze"),
+    ("normals", "central", r"exact, grid, smooth"),
+    ("traversal", "kdtree", r"macrocell, dda, octree, nested, march"),
 ])
 def test18_unknown_choice(mods, name, value, valid):
     mi, dr, shape = mods
