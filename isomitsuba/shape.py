@@ -308,6 +308,15 @@ class IsoSurface:
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
         """First hit along ``ray`` within ``[0, ray.maxt]`` (``t = inf`` where none)."""
+        return self._trace(ray, active)[0]
+
+    def traversal_steps(self, ray, active=True):
+        """Loop iterations of the traversal per ray (cells tested plus empty-space leaps,
+        or samples for ``march``): the cost measure of the benchmarks."""
+        return self._trace(ray, active)[1]
+
+    def _trace(self, ray, active):
+        """(preliminary intersection, traversal steps) of ``ray``."""
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -326,7 +335,7 @@ class IsoSurface:
         o_e64 = dr.fma(d64, t_near, o64)
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         if self.traversal == "march":
-            found, cell, sigma = self._march(o_e, d, mi.Float(t_far - t_near), active)
+            found, cell, sigma, steps = self._march(o_e, d, mi.Float(t_far - t_near), active)
             t = mi.Float(t_near + mi.Float64(sigma))
         else:
             hit = first_cell(self._grid, o_e, d, mi.Float(t_far - t_near), self._iso,
@@ -340,7 +349,7 @@ class IsoSurface:
             margin = 1e-4 * dr.rcp(dr.norm(d))
             sigma = self._refine(k, hit.lo, hit.hi, margin)
             t = mi.Float(t_near + (s_cell + mi.Float64(sigma)))
-            found, cell = hit.found, hit.cell
+            found, cell, steps = hit.found, hit.cell, hit.steps
         found &= t <= ray.maxt
 
         pi = dr.zeros(mi.PreliminaryIntersection3f)
@@ -351,17 +360,17 @@ class IsoSurface:
             pi.shape = dr.select(found, self._shape_ptr, self._no_shape)
         elif found and self._shape_ptr is not None:
             pi.shape = self._shape_ptr
-        return pi
+        return pi, dr.select(active, steps, 0)
 
     def _march(self, o, d, s_end, active):
         """The stepping-ray traversal: (found, cell, s) from the grid entry ``o``."""
         step = self.step * dr.rcp(dr.norm(d))            # cells -> ray parameter
-        found, lo, hi, f_lo, f_hi, _ = first_segment(self._grid, o, d, s_end, self._iso,
-                                                     step, active)
+        found, lo, hi, f_lo, f_hi, steps = first_segment(self._grid, o, d, s_end, self._iso,
+                                                         step, active)
         s = place_hit(self._grid, o, d, self._iso, self.method, lo, hi, f_lo, f_hi, found)
         cells = mi.Vector3i([n - 2 for n in self.volume.shape_xyz])
         cell = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s, o))), 0, cells)
-        return found, cell, s
+        return found, cell, s, steps
 
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
