@@ -70,6 +70,10 @@ directly (no triangle mesh in between).
      - BSDF
      - The surface's BSDF. (Default: ``diffuse``)
 
+Parameters that belong to another method or traversal than the chosen one (e.g.
+``eps`` with ``method="marmitt"``) are accepted and ignored, so that one scene template
+can expose them all; unknown names are errors.
+
 Normals face the lower-value side of the iso-surface (``n = -grad f / |grad f|``).
 
 In XML::
@@ -206,8 +210,11 @@ class IsoSurface:
             spacing = np.array(spacing, dtype=np.float64).reshape(-1)
         self.volume = _load_volume(props, spacing)
         self.method = check_choice("method", str(_get(props, "method", "marmitt")), METHODS)
+        # Sub-parameters of the other methods are accepted and ignored, so that one scene
+        # template can expose all of them (e.g. scenes/brain.xml); typos still fail
         self._method = make_method(self.method, **{
-            p: _get(props, p) for p in METHOD_PARAMETERS if _get(props, p) is not None})
+            p: _get(props, p) for p in METHODS[self.method].parameters
+            if _get(props, p) is not None})
         self._bracket, self._refine = self._method.bracket, self._method.refine
         self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
         self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),

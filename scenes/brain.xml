@@ -23,6 +23,11 @@
     <default name="normals" value="exact"/>
     <default name="traversal" value="macrocell"/>
     <default name="brick" value="2"/>
+    <default name="depth" value="4"/>
+    <default name="factors" value="4,4"/>
+    <default name="step" value="0.5"/>
+    <default name="iterations" value="3"/>
+    <default name="eps" value="1e-5"/>
     <default name="shading" value="phong"/>
     <default name="shadows" value="true"/>
 
@@ -63,6 +68,12 @@
         <string name="normals" value="$normals"/>
         <string name="traversal" value="$traversal"/>
         <integer name="brick" value="$brick"/>
+        <!-- Used only by the traversal / method they belong to -->
+        <integer name="depth" value="$depth"/>
+        <string name="factors" value="$factors"/>
+        <float name="step" value="$step"/>
+        <integer name="iterations" value="$iterations"/>
+        <float name="eps" value="$eps"/>
         <transform name="to_world">
             <translate x="-63.5" y="-63.5" z="-41.5"/>
             <scale value="0.015748"/>
