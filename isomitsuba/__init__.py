@@ -23,6 +23,7 @@ _VARIANT_MODULES = (
     "isomitsuba.integrators.bridge",
     "isomitsuba.shape",
     "isomitsuba.integrators.direct",
+    "isomitsuba.integrators.path",
 )
 
 
