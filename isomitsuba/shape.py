@@ -235,9 +235,8 @@ class IsoSurface:
         to_world = _get(props, "to_world")
         to_world = (mi.ScalarTransform4d() if to_world is None else
                     mi.ScalarTransform4d(np.array(to_world.matrix, dtype=np.float64)))
-        self._grid_to_world_s = to_world @ mi.ScalarTransform4d().translate(
-            mi.ScalarVector3d(self.volume.origin)) @ mi.ScalarTransform4d().scale(
-            mi.ScalarVector3d(self.volume.spacing))
+        self._grid_to_world_s = to_world @ mi.ScalarTransform4d(
+            self.volume.grid_to_object())
         # Opaque, so that moving the shape does not bake constants into the kernel. The
         # ray setup runs in float64: a camera ~200 cells away would otherwise lose
         # ~1e-5 cells to rounding before the traversal even starts.

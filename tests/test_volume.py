@@ -405,13 +405,17 @@ def test28_registry_dispatch(tmp_path):
 
 
 def test29_registry_unknown_extension(tmp_path):
-    path = tmp_path / "a.raw"
+    path = tmp_path / "a.xyz"
     path.write_bytes(b"\0" * 8)
-    with pytest.raises(VolumeFormatError, match=r"a\.raw: unknown volume file extension "
-                                                r"'\.raw'; supported: \.den, \.npy, \.vol"):
+    with pytest.raises(VolumeFormatError, match=r"a\.xyz: unknown volume file extension "
+                                                r"'\.xyz' and unrecognised content; "
+                                                r"supported: \.dcm, \.den, .*\.vol"):
         read_volume(path)
-    with pytest.raises(VolumeFormatError, match=r"extension \(none\); supported: \.den"):
+    (tmp_path / "noext").write_bytes(b"hello")
+    with pytest.raises(VolumeFormatError, match=r"extension \(none\) and unrecognised"):
         read_volume(tmp_path / "noext")
+    with pytest.raises(FileNotFoundError, match=r"volume file not found: '.*nothere'"):
+        read_volume(tmp_path / "nothere")
 
 
 def test30_registry_missing_file(tmp_path):

@@ -1,6 +1,13 @@
-"""Volumes: the :class:`Volume` type and one reader per file format."""
+"""Volumes: the :class:`Volume` type, one reader per file format, and the registry.
 
-from .volume import Volume
-from .readers import read_volume, READERS
+Formats (see ``docs/volumes.md``): VolPack ``.den``, Mitsuba ``.vol``, NumPy ``.npy``,
+raw dumps, and -- with their optional extras -- NRRD (``isomitsuba[nrrd]``), NIfTI
+(``isomitsuba[nifti]``) and DICOM series (``isomitsuba[dicom]``). The optional
+libraries are imported only when such a file is read.
+"""
 
-__all__ = ["Volume", "read_volume", "READERS"]
+from .volume import MAX_SAMPLES, Volume
+from .readers import FORMATS, OPTIONS, READERS, MissingReaderError, format_of, read_volume
+
+__all__ = ["Volume", "MAX_SAMPLES", "read_volume", "format_of", "READERS", "FORMATS",
+           "OPTIONS", "MissingReaderError"]

@@ -29,13 +29,13 @@ class MissingReaderError(VolumeFormatError, ImportError):
     """
 
 
-def require(module: str, *, package: str, extra: str, what: str):
+def require(module: str, *, package: str, extra: str, what: str, action="reading"):
     """Import ``module`` or raise :class:`MissingReaderError` naming the extra."""
     try:
         return importlib.import_module(module)
     except ImportError as e:
         raise MissingReaderError(
-            f"reading {what} needs the Python package {package!r}, which is not "
+            f"{action} {what} needs the Python package {package!r}, which is not "
             f"installed: pip install 'isomitsuba[{extra}]' (or pip install {package})"
         ) from e
 
@@ -82,8 +82,9 @@ def regular_file_size(path) -> int:
     return st.st_size
 
 
-def decompress(path, fileobj, encoding: str, n_bytes: int) -> bytes:
-    """Exactly ``n_bytes`` decompressed from ``fileobj`` ('gzip' or 'bzip2').
+def decompress(path, fileobj, encoding: str, n_bytes: int, *, at_most=False) -> bytes:
+    """The first ``n_bytes`` decompressed from ``fileobj`` ('gzip' or 'bzip2'); fewer
+    is an error unless ``at_most``.
 
     The decompressor is never asked for more than the bytes still missing, so a
     compression bomb costs at most ``n_bytes`` (which the caller has bounded).
@@ -119,7 +120,7 @@ def decompress(path, fileobj, encoding: str, n_bytes: int) -> bytes:
                     break
     except (zlib.error, OSError, EOFError, ValueError) as e:
         raise VolumeFormatError(f"{path}: corrupt {encoding} data: {e}") from e
-    if len(out) < n_bytes:
+    if len(out) < n_bytes and not at_most:
         raise VolumeFormatError(
             f"{path}: truncated {encoding} data: expected {n_bytes} bytes after "
             f"decompression, found {len(out)}")
@@ -143,14 +144,12 @@ def make_volume(path, data: np.ndarray, **geometry) -> Volume:
         return Volume(data, **geometry)
 
 
-def select_channel(path, data: np.ndarray, axis: int, channel: int | None,
-                   what: str) -> np.ndarray:
-    """Drop the non-spatial ``axis`` of ``data``: squeeze it when it has size 1, else
-    take ``channel`` (refusing multi-channel data when that is None)."""
-    n = data.shape[axis]
+def channel_index(path, n: int, channel: int | None, what: str) -> int:
+    """The entry to take along a non-spatial axis of size ``n``: 0 when ``n == 1``,
+    else ``channel`` (multi-channel data are refused when that is None)."""
     if channel is None:
         if n == 1:
-            return np.take(data, 0, axis=axis)
+            return 0
         raise VolumeDataError(
             f"{path}: {what} has {n} channels (a non-spatial axis of size {n}); "
             f"isomitsuba needs a scalar field: pass channel=0..{n - 1} to read one")
@@ -160,7 +159,7 @@ def select_channel(path, data: np.ndarray, axis: int, channel: int | None,
         raise VolumeDataError(
             f"{path}: channel {channel} out of range: {what} has {n} channels "
             f"(0..{n - 1})")
-    return np.take(data, int(channel), axis=axis)
+    return int(channel)
 
 
 def no_channels(path, channel, what: str) -> None:

@@ -8,7 +8,9 @@ are mapped (``mmap_mode='r'``), so an absurd shape is refused without allocating
 
 from __future__ import annotations
 
+import io
 import os
+import tokenize
 
 import numpy as np
 
@@ -20,6 +22,8 @@ MAGIC = np.lib.format.MAGIC_PREFIX
 _HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0,
                    (2, 0): np.lib.format.read_array_header_2_0,
                    (3, 0): np.lib.format.read_array_header_2_0}
+# numpy's own default limit on the header's length (bytes), for untrusted files.
+_MAX_HEADER = 10000
 
 
 def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
@@ -31,16 +35,20 @@ def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
         raise VolumeFormatError(
             f"{path}: not a .npy file: expected magic {MAGIC!r}, found {magic!r} "
             f"(.npz archives and pickles are not read)")
+    # Parse from memory: a header length field claiming gigabytes must not make a
+    # file read allocate them (numpy refuses headers beyond _MAX_HEADER anyway)
     f.seek(0)
+    head = io.BytesIO(f.read(_MAX_HEADER + 16))
     try:
-        version = np.lib.format.read_magic(f)
+        version = np.lib.format.read_magic(head)
         if version not in _HEADER_READERS:
             raise ValueError(f"unsupported .npy format version {version}, expected one "
                              f"of {sorted(_HEADER_READERS)}")
-        shape, _, dtype = _HEADER_READERS[version](f)
-    except (ValueError, EOFError) as e:
+        shape, _, dtype = _HEADER_READERS[version](head, max_header_size=_MAX_HEADER)
+    except (ValueError, EOFError, SyntaxError, TypeError, KeyError, RecursionError,
+            tokenize.TokenError) as e:  # numpy parses the header as a Python literal
         raise VolumeFormatError(f"{path}: malformed .npy header: {e}") from e
-    return shape, dtype, f.tell()
+    return shape, dtype, head.tell()
 
 
 def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
@@ -65,6 +73,9 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
         raise VolumeDataError(
             f"{path}: expected a 3-D array in (Z, Y, X) order, found {len(shape)}-D "
             f"with shape {shape}")
+    if min(shape) < 0:
+        raise VolumeFormatError(
+            f"{path}: invalid .npy shape {shape}: expected non-negative dimensions")
     count = int(np.prod(shape, dtype=object))  # exact: no int64 overflow
     if count > MAX_SAMPLES:
         raise VolumeDataError(
@@ -80,7 +91,7 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
     try:
         mapped = np.load(path, mmap_mode="r", allow_pickle=False)
         data = np.array(mapped)
-    except (ValueError, EOFError, OSError) as e:
+    except (ValueError, EOFError, OSError, OverflowError) as e:
         raise VolumeFormatError(f"{path}: malformed .npy file: {e}") from e
     del mapped
     try:

@@ -30,6 +30,7 @@ a ``kinds`` entry other than ``domain`` / ``space``, e.g. ``vector``, ``RGB-colo
 
 from __future__ import annotations
 
+import errno
 import os
 import warnings
 from pathlib import Path
@@ -37,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import (check_samples, check_size, decompress, make_volume, no_channels,
-                      regular_file_size, require, select_channel)
+from ._common import (channel_index, check_samples, check_size, decompress, make_volume,
+                      no_channels, regular_file_size, require)
 from .volume import Volume
 
 MAGIC = b"NRRD"
@@ -193,9 +194,9 @@ def _grid_to_object(path, header, spatial: list[int], sizes) -> np.ndarray:
 
 
 def _data_source(path, header, f):
-    """The open file holding the data, positioned after ``line skip``, and its size.
+    """(open file holding the data, its size, whether it was opened here).
 
-    A detached header names one data file, relative to the header's folder.
+    A detached header names one data file, absolute or relative to the header's folder.
     """
     data_file = _field(header, "data file", "datafile")
     if data_file is None:
@@ -207,6 +208,9 @@ def _data_source(path, header, f):
     data_path = Path(data_file)
     if not data_path.is_absolute():
         data_path = Path(path).parent / data_path
+    if not data_path.exists():
+        raise FileNotFoundError(errno.ENOENT, f"NRRD data file named by {path} not found",
+                                str(data_path))
     size = regular_file_size(data_path)
     return open(data_path, "rb"), size, True
 
@@ -260,6 +264,11 @@ def read_nrrd(path: str | os.PathLike, *, channel: int | None = None) -> Volume:
         count = check_samples(path, sizes, "NRRD", axes="file order, fastest first")
         n_bytes = count * dtype.itemsize
         to_object = _grid_to_object(path, header, spatial, sizes)
+        if dim == 4:  # the channel is checked before reading too
+            (axis,) = set(range(dim)) - set(spatial)
+            entry = channel_index(path, int(sizes[axis]), channel, "NRRD file")
+        else:
+            no_channels(path, channel, "this NRRD file")
 
         # ---------------- Data, no more than the header implies
         line_skip = int(_field(header, "line skip", "lineskip", default=0))
@@ -284,10 +293,7 @@ def read_nrrd(path: str | os.PathLike, *, channel: int | None = None) -> Volume:
     # ---------------- (Z, Y, X) tensor order, channel axis dropped
     data = raw.reshape(tuple(int(s) for s in sizes[::-1]))
     if dim == 4:
-        (axis,) = set(range(dim)) - set(spatial)
-        data = select_channel(path, data, dim - 1 - axis, channel, "NRRD file")
-    else:
-        no_channels(path, channel, "this NRRD file")
+        data = np.take(data, entry, axis=dim - 1 - axis)
     assert data.shape == shape_xyz[::-1]
     return make_volume(path, data, to_object=to_object)
 
@@ -338,5 +344,8 @@ def _read_samples(path, src, src_size, encoding, dtype, count, n_bytes, byte_ski
         raise VolumeFormatError(
             f"{path}: NRRD byte skip {byte_skip} inside {encoding} data exceeds the "
             f"limit of {MAX_COMPRESSED_SKIP}")
-    blob = decompress(path, src, encoding, byte_skip + n_bytes)
+    # One byte more than needed: its presence means the header under-states the data
+    blob = decompress(path, src, encoding, byte_skip + n_bytes + 1, at_most=True)
+    check_size(path, expected=byte_skip + n_bytes, found=len(blob),
+               what=f"decompressed NRRD {encoding} data for {count} {dtype.name} samples")
     return np.frombuffer(blob, dtype=dtype, count=count, offset=byte_skip)

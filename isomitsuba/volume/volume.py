@@ -77,6 +77,7 @@ def _affine(value) -> np.ndarray:
             f"to_object must map the grid axes to independent directions: expected "
             f"|det| / (product of column lengths) > {MIN_AXIS_INDEPENDENCE}, found "
             f"{independence:.3g} (column lengths {tuple(lengths.tolist())})")
+    m += 0.0  # no negative zeros (from mirrored frames) in printed matrices
     m.setflags(write=False)
     return m
 
