@@ -271,7 +271,8 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="describe a volume file and suggest iso-values",
                           description="Dimensions, spacing, value range, histogram and "
                                       "suggested iso-values of a volume file.")
-    info.add_argument("volume", help="volume file (.den, .vol, .npy), or a data-set name "
+    info.add_argument("volume", help="volume file (.den, .vol, .npy, .nrrd, .nii, .raw) or "
+                      "DICOM folder, or a data-set name "
                                      "such as brainsmall.den")
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
