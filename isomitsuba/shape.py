@@ -107,7 +107,7 @@ import mitsuba as mi
 import numpy as np
 
 from .cell import METHODS, NORMALS, make_method
-from .cell.cubic import cubic_coefficients
+from .cell.cubic import cubic_coefficients, eval_cubic
 from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradients,
                            virtual_voxel_gradient)
 from .data import resolve_data_file
@@ -243,7 +243,8 @@ class IsoSurface:
         self._to_grid = mi.Transform4d(self._grid_to_world_s.inverse())
         self._grid_to_world = mi.Transform4f(
             np.array(self._grid_to_world_s.matrix, dtype=np.float32))
-        dr.make_opaque(self._to_grid, self._grid_to_world)
+        self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
+        dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64)
 
         self._grid = self._build_grid()
         self.set_iso(iso)
@@ -326,6 +327,13 @@ class IsoSurface:
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
+        # ---- Unit direction in grid space (float64): the loop measures the ray in
+        # cells, so cubic coefficients and tolerances do not scale with |d|; a zero
+        # (or non-finite) direction is a miss
+        d_len = dr.norm(d64)
+        active &= (d_len > 0) & dr.isfinite(d_len) & dr.all(dr.isfinite(o64))
+        d64 = d64 * dr.rcp(d_len)
+
         # ---- Clip the ray to the grid box [0, n-1]^3 (float64, once per ray)
         hi = mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
         inv_d = dr.rcp(d64)
@@ -334,33 +342,32 @@ class IsoSurface:
         t_min = dr.select(d64 == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
         t_max = dr.select(d64 == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
         t_near = dr.maximum(dr.max(t_min), 0)
-        t_far = dr.minimum(dr.min(t_max), mi.Float64(ray.maxt))
+        t_far = dr.minimum(dr.min(t_max), mi.Float64(ray.maxt) * d_len)
         active &= t_near <= t_far
 
         # ---- Traverse in float32 from the entry point, bracketing the first root ...
         o_e64 = dr.fma(d64, t_near, o64)
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
+        s_end = mi.Float(t_far - t_near)
         if self.traversal == "march":
-            found, cell, sigma, steps = self._march(o_e, d, mi.Float(t_far - t_near), active)
-            t = mi.Float(t_near + mi.Float64(sigma))
+            found, cell, sigma, steps = self._march(o_e, d, s_end, active)
+            s64 = t_near + mi.Float64(sigma)
         else:
-            hit = first_cell(self._grid, o_e, d, mi.Float(t_far - t_near), self._iso,
-                             self._bracket, active)
-            # ---- ... and refine it once per ray, on the cubic of a float64-exact origin
-            c = self._grid.corners(hit.cell, self._iso, hit.found)
-            s_cell = mi.Float64(hit.s_cell)
-            origin = mi.Vector3f(dr.fma(d64, s_cell, o_e64) - mi.Vector3d(hit.cell))
-            k = cubic_coefficients(c, origin, d)
-            # The loop's float32 origin is off by ~1e-6 cells: widen its bracket a little
-            margin = 1e-4 * dr.rcp(dr.norm(d))
-            sigma = self._refine(k, hit.lo, hit.hi, margin)
-            t = mi.Float(t_near + (s_cell + mi.Float64(sigma)))
+            hit = first_cell(self._grid, o_e, d, s_end, self._iso, self._bracket, active)
+            sigma = self._refine_hit(hit, o_e64, d64, d)
+            s64 = t_near + (mi.Float64(hit.s_cell) + mi.Float64(sigma))
             found, cell, steps = hit.found, hit.cell, hit.steps
-        found &= t <= ray.maxt
 
+        # ---- Back to the world ray's parameter; keep the float32 rounding residual
+        t64 = s64 * dr.rcp(d_len)
+        t = mi.Float(t64)
+        found &= t <= ray.maxt
         pi = dr.zeros(mi.PreliminaryIntersection3f)
         pi.valid = found
         pi.t = dr.select(found, t, dr.inf)
+        # prim_uv.x carries t64 - t, so that the surface interaction can place the hit
+        # point to float64 accuracy (a float32 t ~1e5 cells away is off by ~4e-3 cells)
+        pi.prim_uv = mi.Point2f(mi.Float(t64 - mi.Float64(t)), 0)
         pi.prim_index = dr.select(found, self._grid.node_index(cell), 0)
         if dr.is_jit_v(mi.Float):
             pi.shape = dr.select(found, self._shape_ptr, self._no_shape)
@@ -368,9 +375,36 @@ class IsoSurface:
             pi.shape = self._shape_ptr
         return pi, dr.select(active, steps, 0)
 
+    def _refine_hit(self, hit, o_e64, d64, d):
+        """The hit in the loop's bracketed cell, in its local parameter.
+
+        The cell's cubic is rebuilt from a float64-exact local origin and bracketed
+        again (the loop's float32 origin is off by ~1e-6 cells); where that finds no
+        root (a root within rounding of a face, whose sign the loop carried from the
+        previous cell) or finds another piece of the cubic, the loop's bracket is used,
+        widened by 1e-4 cells."""
+        c = self._grid.corners(hit.cell, self._iso, hit.found)
+        origin = mi.Vector3f(dr.fma(d64, mi.Float64(hit.s_cell), o_e64) -
+                             mi.Vector3d(hit.cell))
+        k = cubic_coefficients(c, origin, d)
+        # Local exit of the cell along the unit direction
+        bound = dr.select(d > 0, mi.Vector3f(1), mi.Vector3f(0))
+        s1 = dr.maximum(dr.min(dr.select(d == 0, dr.inf, (bound - origin) * dr.rcp(d))), 0)
+        if not self._method.exact:
+            return self._refine(k, hit.lo, hit.hi, 0.0)
+        again, lo, hi = self._bracket(k, mi.Float(0), s1, eval_cubic(k, mi.Float(0)),
+                                      eval_cubic(k, s1))
+        # Only the same piece counts: at a face root the loop's carried sign can put the
+        # crossing at the entry, where the rebuilt cubic sees a later piece instead
+        slack = 1e-4
+        again &= (dr.abs(lo - hit.lo) <= slack) & (dr.abs(hi - hit.hi) <= slack)
+        margin = dr.select(again, 0.0, slack)
+        return self._refine(k, dr.select(again, lo, hit.lo), dr.select(again, hi, hit.hi),
+                            margin)
+
     def _march(self, o, d, s_end, active):
         """The stepping-ray traversal: (found, cell, s) from the grid entry ``o``."""
-        step = self.step * dr.rcp(dr.norm(d))            # cells -> ray parameter
+        step = mi.Float(self.step)                       # d is a unit vector: cells
         found, lo, hi, f_lo, f_hi, steps = first_segment(self._grid, o, d, s_end, self._iso,
                                                          step, active)
         s = place_hit(self._grid, o, d, self._iso, self.method, lo, hi, f_lo, f_hi, found)
@@ -386,7 +420,10 @@ class IsoSurface:
         """Surface interaction at the preliminary hit ``pi``; normals face lower values."""
         active = mi.Bool(active) & pi.is_valid()
         o, d = self._grid_ray(ray)
-        p_grid = mi.Vector3f(dr.fma(d, mi.Float64(pi.t), o))
+        # t to float64 accuracy (see _trace), so the point lies on the surface
+        t64 = mi.Float64(pi.t) + mi.Float64(pi.prim_uv.x)
+        p_grid64 = dr.fma(d, t64, o)
+        p_grid = mi.Vector3f(p_grid64)
         nx, ny, _ = self.volume.shape_xyz
         idx = pi.prim_index
         cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
@@ -406,7 +443,7 @@ class IsoSurface:
 
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.t = dr.select(active, pi.t, dr.inf)
-        si.p = ray(pi.t)
+        si.p = mi.Point3f(self._grid_to_world64 @ mi.Point3d(p_grid64))
         si.n = mi.Normal3f(n)
         si.sh_frame = mi.Frame3f(si.n)
         si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t

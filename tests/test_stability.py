@@ -73,16 +73,11 @@ CLAIMED_EXACT = {"linear": {"two_leading_zero"}, "neubauer": {"two_leading_zero"
 
 # (method, family) -> reason: known library bugs, reproduced minimally in test05/test06
 CELL_BUGS = {
-    ("marmitt", "close_pair"): "BUG: marmitt.refine (8 safeguarded Newton steps) stops "
-                               "short when the root lies next to a derivative root "
-                               "(close root pair); see test05",
-    ("marmitt", "tangent"): "BUG: marmitt.refine stops short near double roots (the "
-                            "same as test05)",
-    ("marmitt", "values_1e-20"): "BUG: the derivative's discriminant underflows in "
-                                 "float32 for values ~1e-20; see test06",
-    ("marmitt", "values_1e20"): "BUG: the derivative's discriminant overflows in "
-                                "float32 for values ~1e20; see test06",
 }
+# Fixed: marmitt.refine with 8 steps stopped short next to a derivative root (close
+# root pairs, tangents); it takes 12 now.
+# Fixed (their tests now pass unmarked): the derivative's discriminant under/overflowed
+# in float32 for values ~1e-20 / ~1e20 (the coefficients are now scaled first).
 
 # ------------------------------------------------------------------ Fixtures ------------
 
@@ -241,15 +236,12 @@ def test04_cell_families(method, family):
             f"t {t[bad[0]]}, reference {refs[bad[0], 0]}")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: marmitt.refine: 8 safeguarded Newton steps do "
-                   "not converge when the root lies next to a derivative root (the flat "
-                   "end of its monotone piece); off by 1e-3 cells on a non-grazing ray")
 def test05_refine_near_a_close_root_pair(mods):
     """Minimal reproduction. f = (x - 0.58)(y - 0.59)(z - 0.87) along the diagonal from
     (0, 0, 0): roots at t = 0.58, 0.59, 0.87; the first is well conditioned (float32
     limit ~2e-5: |f'| = 2.9e-3, values ~0.3) and the ray is not grazing (cos 0.58).
-    marmitt returns 0.578989 (error 1.0e-3); the bracket is [0, 0.584956] and refine
-    with 16 iterations reaches 0.579985. Through the shape (the cell as a 2^3 grid,
+    With 8 refine steps marmitt returned 0.578989 (error 1.0e-3; the bracket is
+    [0, 0.584956]); it takes 12 now. Through the shape (the cell as a 2^3 grid,
     ray (-1, -1, -1) + t (1, 1, 1)) t = 1.57899, reference 1.5800.
     Second case: the saddle of test01 at iso -1e-6 (roots 0.499, 0.501) gives 0.49788."""
     mi, dr, shape = mods
@@ -266,19 +258,11 @@ def test05_refine_near_a_close_root_pair(mods):
     assert abs(t_shape - 1.58) < 5e-5
 
 
-@pytest.mark.parametrize("scale", [
-    pytest.param(1e-25, marks=pytest.mark.xfail(strict=True, reason="BUG: marmitt: the "
-                 "derivative's discriminant (2b)^2 - 12ac underflows in float32 for tiny "
-                 "values, so a double crossing in one cell is missed")),
-    1e-18, 1.0, 1e18,
-    pytest.param(1e20, marks=pytest.mark.xfail(strict=True, reason="BUG: marmitt: the "
-                 "derivative's discriminant overflows to inf in float32 for values "
-                 "~1e19 and more, so a double crossing in one cell is missed")),
-])
+@pytest.mark.parametrize("scale", [1e-25, 1e-18, 1.0, 1e18, 1e20])
 def test06_double_crossing_at_any_value_scale(mods, scale):
     """Minimal reproduction. The saddle of test01 scaled by ``scale``, iso -0.04 * scale:
-    crossings at t = 0.3 and 0.7, entry and exit values on the same side. marmitt finds
-    them for scales 1e-18 .. 1e18 and returns inf at 1e-25 and 1e19 (cubic coefficients
+    crossings at t = 0.3 and 0.7, entry and exit values on the same side. marmitt found
+    them for scales 1e-18 .. 1e18 only and returned inf at 1e-25 and 1e19 (cubic coefficients
     ~scale, the derivative's discriminant ~scale^2: outside float32's normal range, and
     Dr.Jit's worker threads flush denormals; on random cells the misses start at ~1e-19
     and ~1e18, docs/robustness.md). The same through
@@ -371,10 +355,10 @@ def test08_roots_on_cell_faces_no_cracks(mods, traversal, kind):
             assert_no_failures(s, f"{traversal} {kind}", o, d, t, t_ref)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: the refine bracket is widened by margin = 1e-4 "
-                   "cells on both sides (shape._trace); where it ends at a derivative root "
-                   "the widened piece is not monotone and refine lands up to 1e-4 cells "
-                   "past the root")
+@pytest.mark.xfail(strict=True, reason="BUG: where re-bracketing on the float64-exact cubic "
+                   "fails (roots at nodes), the loop's bracket is widened by 1e-4 cells "
+                   "(shape._refine_hit); where it ends at a derivative root the widened "
+                   "piece is not monotone and refine lands up to 1e-4 cells past the root")
 def test09_no_late_hits_at_vertices(mods):
     """Rays aimed at nodes at the iso-value (integer data): no hit after a clear
     crossing. Minimal reproduction: data R.integer_field() (17^3, seed 1), iso 1, ray
@@ -541,16 +525,9 @@ def test13_degenerate_rays_never_hang_nor_nan(degenerate_outcomes):
 def _zero_direction_params():
     for tr in traversals():
         for m in METHODS:
-            if tr == "march" or m in ("midpoint", "linear"):
-                reason = ("BUG: a zero direction from a point where f == iso gets the "
-                          "finite t = maxt / 2 = 1.7e38, valid (the middle of [0, maxt])")
-            elif m == "schwarze":
-                reason = ("BUG: schwarze: a zero direction from a point where f != iso "
-                          "gets the finite t = maxt = 3.4e38, valid")
-            else:
-                reason = None
-            marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
-            yield pytest.param(tr, m, marks=marks, id=f"{tr}-{m}")
+            # Fixed: midpoint/linear/march returned t = 1.7e38 and schwarze 3.4e38 (valid)
+            # for a zero direction; the ray setup now makes it a miss
+            yield pytest.param(tr, m, id=f"{tr}-{m}")
 
 
 @pytest.mark.parametrize("traversal,method", list(_zero_direction_params()))
@@ -587,9 +564,6 @@ MARCH_HANG = textwrap.dedent("""
 
 
 @pytest.mark.skipif("march" not in traversals(), reason="no 'march' traversal")
-@pytest.mark.xfail(strict=True, reason="BUG: 'march' hangs: s + step rounds back to s in "
-                   "float32 once s > 2^24 * step (32768 cells for step 1e-3), and the "
-                   "loop never ends")
 def test15_march_never_hangs_on_long_grids():
     """Minimal reproduction: nodes (2, 2, 40000), zeros except the last layer (1), iso
     0.5, traversal 'march' with step 1e-3, ray (-1, 0.5, 0.5) + t (1, 0, 0): expected
@@ -627,9 +601,11 @@ def _direction_params():
            "coefficients scale as |d|^3 .. |d| and under/overflow in float32 (depth "
            "errors ~6e-3 cells at |d| 1e-12, wrong hits at 1e14), and "
            "margin = 1e-4 / norm(d) is inf below |d| ~1e-19 (every ray misses)")
+    # Fixed by normalising the grid-space direction in the float64 ray setup: ``bug``
+    # describes what these cases did before
+    del bug
     for e in (-20, -15, -12, -10, 0, 10, 13, 14, 15):
-        marks = [pytest.mark.xfail(strict=True, reason=bug)] if e < -11 or e > 13 else []
-        yield pytest.param(e, marks=marks, id=f"1e{e}")
+        yield pytest.param(e, id=f"1e{e}")
 
 
 @pytest.mark.parametrize("exponent", list(_direction_params()))
@@ -713,10 +689,10 @@ def test20_watertight_every_traversal(mods, traversal):
 def _self_hit_params():
     for scale in (1.0, 1000.0):
         yield pytest.param(scale, 60.0, id=f"scale{scale:g}-camera60")
-    yield pytest.param(1.0, 1e5, id="scale1-camera1e5", marks=pytest.mark.xfail(
-        strict=True, reason="BUG: si.p = ray(t) in float32 world space is off the surface "
-        "by ~6e-8 * t along the ray (0.004 cells for a camera 1e5 cells away), more than "
-        "Mitsuba's spawn offset (1 + max|p|) * 8.9e-5 (~1e-3 cells): 12 % self-hits"))
+    # Fixed: si.p = ray(t) in float32 was off the surface by ~6e-8 * t along the ray
+    # (0.004 cells for a camera 1e5 cells away, 12 % self-hits); the hit now carries
+    # t's float32 residual and si.p is placed in float64 grid space
+    yield pytest.param(1.0, 1e5, id="scale1-camera1e5")
 
 
 @pytest.mark.parametrize("scale,camera", list(_self_hit_params()))

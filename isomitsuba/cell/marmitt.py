@@ -31,7 +31,10 @@ def _derivative_roots(k, s0, s1):
     """Both roots of the derivative 3a s^2 + 2b s + c, sorted, with roots that are
     complex or outside (s0, s1) replaced by s1 (which collapses their interval)."""
     a, b, c, _ = k
-    qa, qb = 3 * a, 2 * b
+    # Scaled to a largest coefficient of 1 (the roots do not change): the discriminant
+    # of values around 1e-20 or 1e20 would underflow or overflow float32
+    scale = dr.rcp(dr.maximum(dr.maximum(dr.abs(a), dr.abs(b)), dr.abs(c)))
+    qa, qb, c = 3 * a * scale, 2 * b * scale, c * scale
     disc = dr.fma(qb, qb, -4 * qa * c)
     # Numerically stable quadratic formula; q == 0 only when qb == disc == 0
     q = -0.5 * (qb + dr.copysign(dr.sqrt(dr.maximum(disc, 0)), qb))
@@ -64,7 +67,7 @@ def bracket(k, s0, s1, f0=None, f1=None):
     return hit_a | hit_b | hit_c, lo, hi
 
 
-def refine(k, lo, hi, margin=0.0, iterations: int = 8):
+def refine(k, lo, hi, margin=0.0, iterations: int = 12):
     """Root of the cubic ``k`` inside the monotone bracket ``[lo, hi]``.
 
     ``margin`` widens the bracket on both sides first (the traversal's float32 bracket
@@ -77,8 +80,11 @@ def refine(k, lo, hi, margin=0.0, iterations: int = 8):
     piece: from the midpoint, Newton overshoots there every time and bisection gains one
     bit per step (one BrainSmall camera ray stopped 8.4e-3 cells early that way); from
     the secant point it converges at once. Plain regula falsi stalls on one-sided
-    convergence. ``iterations`` is unrolled into the kernel (a small fixed count; 8
-    reach float32 accuracy on every BrainSmall camera ray, 6 leave a few at 3e-4 cells).
+    convergence. ``iterations`` is unrolled into the kernel (a small fixed count). 8
+    reach float32 accuracy on every BrainSmall camera ray, but a root next to a
+    derivative root (a close root pair: the flat end of its piece, where Newton keeps
+    leaving the bracket) needed 12: with 8, 37 % of such cells stopped ~1e-3 short
+    (tests/test_stability.py). 12 cost ~3 % of the frame.
     """
     exact_lo, exact_hi = eval_cubic(k, lo) == 0, eval_cubic(k, hi) == 0
     lo0, hi0 = lo, hi

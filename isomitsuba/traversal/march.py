@@ -39,7 +39,9 @@ def first_segment(grid, o, d, s_end, iso, step, active):
     active = mi.Bool(active)
 
     while dr.hint(active, label="isosurface_march"):
-        s_next = dr.minimum(s + step, s_end)
+        # From the step count, not s + step: accumulating would stall once s is so
+        # large that s + step rounds back to s (grids of ~2^24 steps)
+        s_next = dr.minimum(mi.Float(steps + 1) * step, s_end)
         f_next = grid.sample(dr.fma(d, s_next, o), active) - iso
         hit = active & _brackets(f_s, f_next)
         found |= hit
