@@ -11,6 +11,14 @@ directly (no triangle mesh in between).
      - string
      - Volume file (``.den``, ``.vol``, ``.npy``); relative paths are resolved like any
        Mitsuba file. Exactly one of ``filename`` and ``data`` is required.
+   * - dimensions, dtype, byteorder
+     - string
+     - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
+       ``"X,Y,Z"`` samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
+       ...) and ``"<"`` / ``">"``. (Default: from the file name)
+   * - channel
+     - integer
+     - NRRD / NIfTI files with several channels: the one to use. (Default: refused)
    * - data
      - tensor
      - Samples in tensor order (Z, Y, X), e.g. ``mi.TensorXf(array)`` in a Python dict.
@@ -120,8 +128,11 @@ from .volume import Volume, read_volume
 TRAVERSALS = ("macrocell", "dda", "octree", "nested", "march")
 # Parameters of the intersection methods, accepted where the chosen method has them
 METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
+# Options of the file readers (docs/volumes.md), passed on where the format takes them
+READER_PARAMETERS = ("dimensions", "dtype", "byteorder", "channel")
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
-              "brick", "depth", "factors", "step", "to_world") + METHOD_PARAMETERS
+              "brick", "depth", "factors", "step", "to_world") + METHOD_PARAMETERS + \
+    READER_PARAMETERS
 
 
 DEFAULT_BRICK = 2
@@ -183,7 +194,20 @@ def _load_volume(props, spacing) -> Volume:
     if (filename is None) == (data is None):
         raise ParameterError('isosurface: give exactly one of "filename" and "data"')
     if filename is not None:
-        return read_volume(resolve_data_file(str(filename)), spacing=spacing)
+        dims = _get(props, "dimensions")
+        if dims is not None:
+            try:
+                dims = tuple(int(v) for v in str(dims).replace("x", ",").split(","))
+            except ValueError:
+                dims = ()
+            if len(dims) != 3:
+                raise ParameterError(f'isosurface: dimensions must be "X,Y,Z" (or '
+                                     f'"XxYxZ"), got "{_get(props, "dimensions")}"')
+        channel = _get(props, "channel")
+        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
+                           shape_xyz=dims, dtype=_get(props, "dtype"),
+                           byteorder=_get(props, "byteorder"),
+                           channel=None if channel is None else int(channel))
     return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
 
 
