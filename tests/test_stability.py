@@ -628,11 +628,14 @@ def test17_direction_length(mods, exponent):
 def _scale_invariance_params():
     for m in METHODS:
         for e in (-3, 3):
+            # Fixed: schwarze's eps compared coefficients of different degree, so at
+            # |d| = 1e-3 cubic cells were solved as quadratics (hits moved by up to 9.4
+            # cells); it now solves on the interval mapped to [0, 1]. What remains is
+            # the closed form's conditioning, the study's "unstable":
             marks = [pytest.mark.xfail(strict=True, reason=(
-                "BUG: schwarze: eps is relative to the largest cubic coefficient, and "
-                "the coefficients scale as (|d|^3, |d|^2, |d|, 1): at |d| = 1e-3 (a "
-                "grid with 1 mm cells in a metre world) cubic cells are solved as "
-                "quadratics; hits move by up to 9.4 cells"))] if m == "schwarze" else []
+                "schwarze (by design): the closed-form solve is ill-conditioned, so the "
+                "float32 rounding differences of a rescaled ray move its hits by up to "
+                "3e-3 cells (hit/miss identical)"))] if m == "schwarze" else []
             yield pytest.param(m, e, marks=marks, id=f"{m}-1e{e}")
 
 

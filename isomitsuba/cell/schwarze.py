@@ -29,7 +29,11 @@ class Schwarze:
     exact = False
 
     def bracket(self, k, s0, s1, f0, f1):
-        roots = _cubic_roots(k, self.eps)
+        # Solved on the interval mapped to [0, 1] (s = s0 + L u): eps then compares
+        # coefficients of one scale, whatever units the ray parameter has
+        length = dr.maximum(s1 - s0, 1e-30)
+        roots = _cubic_roots(_shift_scale(k, s0, length), self.eps)
+        roots = [dr.fma(r, length, s0) for r in roots]
         first = s1 + 1.0                           # beyond the interval: no root
         for r in roots:
             inside = dr.isfinite(r) & (r >= s0) & (r <= s1)
@@ -43,6 +47,16 @@ class Schwarze:
 
     def refine(self, k, lo, hi, margin=0.0):
         return lo
+
+
+def _shift_scale(k, s0, length):
+    """The cubic ``k`` in ``u`` where ``s = s0 + length * u``."""
+    a, b, c, d = k
+    # Taylor coefficients at s0, then scaled by powers of the length
+    d0 = dr.fma(dr.fma(dr.fma(a, s0, b), s0, c), s0, d)
+    c0 = dr.fma(dr.fma(3 * a, s0, 2 * b), s0, c)
+    b0 = dr.fma(3 * a, s0, b)
+    return a * length * length * length, b0 * length * length, c0 * length, d0
 
 
 def _cubic_roots(k, eps):
