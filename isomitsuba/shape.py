@@ -108,8 +108,6 @@ themselves (see ``docs/bridge.md``).
 
 from __future__ import annotations
 
-import os
-
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -120,7 +118,7 @@ from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradien
                            virtual_voxel_gradient)
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather, local_origin
+from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather
 from .traversal.macrocell import brick_minmax, empty_distance
 from .traversal.march import first_segment, place_hit
 from .volume import Volume, read_volume
@@ -181,8 +179,7 @@ def _check_unknown(props):
     for key in keys:
         if key in PARAMETERS:
             continue
-        value = props[key] if not isinstance(props, dict) else props[key]
-        if isinstance(value, mi.BSDF):
+        if isinstance(props[key], mi.BSDF):
             continue
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
@@ -411,11 +408,11 @@ class IsoSurface:
         origin = mi.Vector3f(dr.fma(d64, mi.Float64(hit.s_cell), o_e64) -
                              mi.Vector3d(hit.cell))
         k = cubic_coefficients(c, origin, d)
+        if not self._method.exact:
+            return self._refine(k, hit.lo, hit.hi, 0.0)
         # Local exit of the cell along the unit direction
         bound = dr.select(d > 0, mi.Vector3f(1), mi.Vector3f(0))
         s1 = dr.maximum(dr.min(dr.select(d == 0, dr.inf, (bound - origin) * dr.rcp(d))), 0)
-        if not self._method.exact:
-            return self._refine(k, hit.lo, hit.hi, 0.0)
         again, lo, hi = self._bracket(k, mi.Float(0), s1, eval_cubic(k, mi.Float(0)),
                                       eval_cubic(k, s1))
         # Only the same piece counts: at a face root the loop's carried sign can put the

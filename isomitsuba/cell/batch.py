@@ -6,7 +6,6 @@ independent cells at once, with the same float32 arithmetic as the renderer.
 
 from __future__ import annotations
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .marmitt import _brackets
 
 
 class Schwarze:
