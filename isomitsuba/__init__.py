@@ -24,6 +24,7 @@ _VARIANT_MODULES = (
     "isomitsuba.shape",
     "isomitsuba.integrators.direct",
     "isomitsuba.integrators.path",
+    "isomitsuba.integrators.aov",
 )
 
 

@@ -129,9 +129,12 @@ def _render(args) -> int:
 
     # ---------------- Write the EXR and its sRGB 8-bit preview
     out_exr.parent.mkdir(parents=True, exist_ok=True)
-    bitmap = mi.Bitmap(image)
+    # The film's bitmap keeps the channel names (AOVs of isoaov: "dd.T", "nn.X", ...)
+    bitmap = scene.sensors()[0].film().bitmap()
     bitmap.write(str(out_exr))
-    bitmap.convert(component_format=mi.Struct.Type.UInt8, srgb_gamma=True).write(str(out_png))
+    rgb = bitmap.split()[0][1] if len(bitmap.split()) > 1 else bitmap
+    rgb.convert(pixel_format=mi.Bitmap.PixelFormat.RGB, component_format=mi.Struct.Type.UInt8,
+                srgb_gamma=True).write(str(out_png))
 
     film = scene.sensors()[0].film()
     width, height = film.size()

@@ -1,0 +1,97 @@
+"""``isoaov``: arbitrary output variables of the first hit, for analysis and comparisons.
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - aovs
+     - string
+     - Comma-separated ``name:type`` pairs; types ``depth`` (distance along the ray, as
+       Mitsuba's ``aov`` integrator defines it: ``si.t`` for the unit camera rays),
+       ``position``, ``normal`` (geometric, world space), ``iso`` (which iso-surface
+       was hit: 1, 2, ... in scene order; 0 for a native shape or a miss), ``cell``
+       (the hit cell's node index, -1 where no iso-surface was hit) and ``steps``
+       (traversal loop iterations, summed over the scene's iso-surfaces).
+       (Default: ``"dd:depth,nn:normal"``)
+   * - (integrator)
+     - integrator
+     - A nested integrator for the RGB channels. (Default: none, RGB is 0)
+
+Like Mitsuba's ``aov`` integrator, the film gets one channel per scalar (``dd.T``,
+``nn.X``, ``nn.Y``, ``nn.Z``, ...) after R, G, B, A, so an ``hdrfilm`` writes them into
+one multichannel EXR.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from ..errors import ParameterError, check_choice
+from . import bridge
+
+TYPES = {"depth": ("T",), "position": ("X", "Y", "Z"), "normal": ("X", "Y", "Z"),
+         "iso": ("I",), "cell": ("C",), "steps": ("S",)}
+
+
+class IsoAOVIntegrator(mi.SamplingIntegrator):
+    """First-hit AOVs over native shapes and iso-surfaces."""
+
+    def __init__(self, props):
+        super().__init__(props)
+        spec = props.get("aovs", "dd:depth,nn:normal")
+        self.aovs = []
+        for item in str(spec).split(","):
+            name, _, kind = item.strip().partition(":")
+            if not name or not kind:
+                raise ParameterError(f'isoaov: aovs entries are "name:type", got "{item}"')
+            self.aovs.append((name, check_choice("AOV type", kind, TYPES)))
+        self.nested = None
+        for key in props.keys():
+            value = props[key]
+            if isinstance(value, mi.SamplingIntegrator):
+                self.nested = value
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        isos = bridge.isosurfaces(scene)
+        ray = mi.Ray3f(ray)
+        active = mi.Bool(active)
+        si = bridge.ray_intersect(scene, ray, isos, active)
+        valid = active & si.is_valid()
+
+        # ---- Which iso-surface was hit, and its cell: the closest of their own hits
+        which = mi.Float(0)
+        cell = mi.Float(-1)
+        steps = mi.Float(0)
+        best = mi.Float(dr.inf)
+        for number, iso in enumerate(isos, start=1):
+            pi, n_steps = iso._trace(ray, active)
+            steps += mi.Float(n_steps)
+            closer = pi.is_valid() & (pi.t < best) & (pi.t <= si.t)
+            best = dr.select(closer, pi.t, best)
+            which = dr.select(closer, number, which)
+            cell = dr.select(closer, mi.Float(pi.prim_index), cell)
+
+        # ---- Channels
+        values = {"depth": [dr.select(valid, si.t, 0)],
+                  "position": [dr.select(valid, si.p[i], 0) for i in range(3)],
+                  "normal": [dr.select(valid, si.n[i], 0) for i in range(3)],
+                  "iso": [which], "cell": [cell], "steps": [steps]}
+        aovs = [v for _, kind in self.aovs for v in values[kind]]
+        color = mi.Spectrum(0)
+        if self.nested is not None:
+            color, _, nested_aovs = self.nested.sample(scene, sampler, ray, medium, active)
+            aovs += list(nested_aovs)
+        return color, valid, aovs
+
+    def aov_names(self):
+        names = [f"{name}.{c}" for name, kind in self.aovs for c in TYPES[kind]]
+        return names + (list(self.nested.aov_names()) if self.nested is not None else [])
+
+    def to_string(self):
+        return f"IsoAOVIntegrator[aovs={self.aovs}]"
+
+
+mi.register_integrator("isoaov", lambda props: IsoAOVIntegrator(props))
