@@ -403,7 +403,7 @@ class IsoSurface:
         again (the loop's float32 origin is off by ~1e-6 cells); where that finds no
         root (a root within rounding of a face, whose sign the loop carried from the
         previous cell) or finds another piece of the cubic, the loop's bracket is used,
-        widened by 1e-4 cells."""
+        widened by a few float32 ulps of the largest grid coordinate."""
         c = self._grid.corners(hit.cell, self._iso, hit.found)
         origin = mi.Vector3f(dr.fma(d64, mi.Float64(hit.s_cell), o_e64) -
                              mi.Vector3d(hit.cell))
@@ -416,8 +416,11 @@ class IsoSurface:
         again, lo, hi = self._bracket(k, mi.Float(0), s1, eval_cubic(k, mi.Float(0)),
                                       eval_cubic(k, s1))
         # Only the same piece counts: at a face root the loop's carried sign can put the
-        # crossing at the entry, where the rebuilt cubic sees a later piece instead
-        slack = 1e-4
+        # crossing at the entry, where the rebuilt cubic sees a later piece instead. The
+        # tolerance is a few float32 ulps of the largest grid coordinate: how far the
+        # loop's rounding can move a bracket (a fixed 1e-4 cells made hits at iso-valued
+        # nodes up to 1e-4 late in small grids)
+        slack = 8 * max(self.volume.shape_xyz) * 2.0 ** -24
         again &= (dr.abs(lo - hit.lo) <= slack) & (dr.abs(hi - hit.hi) <= slack)
         margin = dr.select(again, 0.0, slack)
         return self._refine(k, dr.select(again, lo, hit.lo), dr.select(again, hi, hit.hi),

@@ -355,10 +355,9 @@ def test08_roots_on_cell_faces_no_cracks(mods, traversal, kind):
             assert_no_failures(s, f"{traversal} {kind}", o, d, t, t_ref)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: where re-bracketing on the float64-exact cubic "
-                   "fails (roots at nodes), the loop's bracket is widened by 1e-4 cells "
-                   "(shape._refine_hit); where it ends at a derivative root the widened "
-                   "piece is not monotone and refine lands up to 1e-4 cells past the root")
+# Fixed: the fallback bracket was widened by a fixed 1e-4 cells, and at iso-valued
+# nodes (where re-bracketing on the float64-exact cubic fails) hits landed up to 1e-4
+# cells late; the widening is now a few float32 ulps of the largest grid coordinate.
 def test09_no_late_hits_at_vertices(mods):
     """Rays aimed at nodes at the iso-value (integer data): no hit after a clear
     crossing. Minimal reproduction: data R.integer_field() (17^3, seed 1), iso 1, ray
