@@ -120,9 +120,15 @@ def _render(args) -> int:
     scene = mi.load_file(str(scene_path), **params)
     t_load = time.perf_counter() - t0
 
+    sensors = scene.sensors()
+    if not 0 <= args.sensor < len(sensors):
+        raise CLIError(f"{scene_path}: sensor index {args.sensor} out of range: the scene "
+                       f"has {len(sensors)} sensor(s), 0..{len(sensors) - 1}")
+    sensor = sensors[args.sensor]
+
     # ---------------- Render (the first render includes JIT compilation)
     t0 = time.perf_counter()
-    image = mi.render(scene)
+    image = mi.render(scene, sensor=sensor)
     dr.eval(image)
     dr.sync_thread()
     t_render = time.perf_counter() - t0
@@ -130,15 +136,15 @@ def _render(args) -> int:
     # ---------------- Write the EXR and its sRGB 8-bit preview
     out_exr.parent.mkdir(parents=True, exist_ok=True)
     # The film's bitmap keeps the channel names (AOVs of isoaov: "dd.T", "nn.X", ...)
-    bitmap = scene.sensors()[0].film().bitmap()
+    bitmap = sensor.film().bitmap()
     bitmap.write(str(out_exr))
     rgb = bitmap.split()[0][1] if len(bitmap.split()) > 1 else bitmap
     rgb.convert(pixel_format=mi.Bitmap.PixelFormat.RGB, component_format=mi.Struct.Type.UInt8,
                 srgb_gamma=True).write(str(out_png))
 
-    film = scene.sensors()[0].film()
+    film = sensor.film()
     width, height = film.size()
-    spp = scene.sensors()[0].sampler().sample_count()
+    spp = sensor.sampler().sample_count()
     print(f"{PROG}: loaded {scene_path} in {t_load:.2f} s ({args.variant})")
     print(f"{PROG}: rendered {width}x{height} at {spp} spp in {t_render:.2f} s "
           f"(first render: includes JIT compilation, or loading from Dr.Jit's kernel cache)")
@@ -265,6 +271,8 @@ def _parser() -> argparse.ArgumentParser:
                         help=f"Mitsuba variant (default: {DEFAULT_VARIANT})")
     render.add_argument("-D", dest="define", action="append", metavar="KEY=VALUE",
                         help="scene parameter, as $KEY in the XML (repeatable)")
+    render.add_argument("-s", "--sensor", type=int, default=0, metavar="INDEX",
+                        help="index of the sensor to render, in scene order (default 0)")
     render.add_argument("--spp", type=int, metavar="N",
                         help="samples per pixel: same as -D spp=N (the scene must use $spp)")
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

@@ -119,3 +119,10 @@ def test08_otsu_two_peaks():
     k1, k2 = otsu3(counts3, centres)
     assert 25 <= k1 <= 40 and 50 <= k2 <= 65
     assert any(25 <= v <= 40 for v in valleys(counts3))
+
+
+def test09_sensor_index_out_of_range(tmp_path):
+    """-s picks the sensor; an index the scene does not have is a one-line error."""
+    proc = cli("render", SCENE, "-o", tmp_path / "b.exr", *SMALL, "-s", "3")
+    assert proc.returncode == 2
+    assert "sensor index 3 out of range: the scene has 1 sensor(s), 0..0" in proc.stderr
