@@ -143,7 +143,7 @@ class Hit:
     s_cell: mi.Float       # ray parameter (from the grid entry) where it enters the cell
     lo: mi.Float           # bracket in the cell's local parameter
     hi: mi.Float
-    steps: mi.UInt32       # loop iterations (cells + skipped bricks) visited
+    steps: mi.UInt32       # loop iterations: cells tested + empty-space leaps
     DRJIT_STRUCT = {"found": mi.Bool, "cell": mi.Vector3i, "s_cell": mi.Float,
                     "lo": mi.Float, "hi": mi.Float, "steps": mi.UInt32}
 
