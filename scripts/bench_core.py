@@ -233,14 +233,16 @@ def render_ms(mi, dr, scene, integrator=None):
 def time_peer_child(mi, dr, peers, args) -> int:
     """Child mode: warm up, time ``args.runs`` renders of the one peer built, print JSON."""
     (name, p), = peers.items()
-    for _ in range(2):
+    # A fresh process needs a few renders before its times settle (seen: 31, 23, then
+    # 19.5 ms for the same scene): warm up with 5
+    for _ in range(5):
         render_ms(mi, dr, p["scene"])
     times = [render_ms(mi, dr, p["scene"])[0] for _ in range(args.runs)]
     shadow_times = []
     if args.shadow_runs:
         shadow_int = mi.load_dict({"type": "isodirect", "shading": "phong", "shadows": True,
                                    **PHONG})
-        for _ in range(2):
+        for _ in range(3):
             render_ms(mi, dr, p["scene"], shadow_int)
         shadow_times = [render_ms(mi, dr, p["scene"], shadow_int)[0]
                         for _ in range(args.shadow_runs)]
@@ -728,7 +730,7 @@ def main(argv=None) -> int:
         f"(ambient {PHONG['ambient']}, specular {PHONG['specular']}, exponent {PHONG['exponent']:g}), "
         f"shadows=false unless stated. First renders, iso-value changes and accuracy use one "
         f"scene per peer in this process. Frame times come from a fresh child process per "
-        f"peer (2 warm-up renders, then `img = mi.render(scene); dr.eval(img); "
+        f"peer (5 warm-up renders, then `img = mi.render(scene); dr.eval(img); "
         f"dr.sync_thread()` timed), two rounds of children over all peers: in one process, "
         f"rendering the sdfgrid scenes slowed later renders of the other scenes (the mesh "
         f"from ~11 to ~18 ms), so in-process times depended on the order of the peers.")
