@@ -61,18 +61,16 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
         si = bridge.ray_intersect(scene, ray, isos, active)
         valid = active & si.is_valid()
 
-        # ---- Which iso-surface was hit, and its cell: the closest of their own hits
+        # ---- Which iso-surface was hit (hits report its stand-in), and its cell
         which = mi.Float(0)
-        cell = mi.Float(-1)
-        steps = mi.Float(0)
-        best = mi.Float(dr.inf)
         for number, iso in enumerate(isos, start=1):
-            pi, n_steps = iso._trace(ray, active)
-            steps += mi.Float(n_steps)
-            closer = pi.is_valid() & (pi.t < best) & (pi.t <= si.t)
-            best = dr.select(closer, pi.t, best)
-            which = dr.select(closer, number, which)
-            cell = dr.select(closer, mi.Float(pi.prim_index), cell)
+            which = dr.select(valid & (si.shape == iso._shape_ptr), number, which)
+        cell = dr.select(which > 0, mi.Float(si.prim_index), -1)
+        # Steps need a second trace: only when asked for
+        steps = mi.Float(0)
+        if any(kind == "steps" for _, kind in self.aovs):
+            for iso in isos:
+                steps += mi.Float(iso.traversal_steps(ray, active))
 
         # ---- Channels
         values = {"depth": [dr.select(valid, si.t, 0)],
