@@ -2,10 +2,16 @@
 
 Subcommands:
 
-``render scene.xml -o out.exr [-m VARIANT] [-D key=value ...] [--spp N]``
+``render scene.xml -o out.exr [-m VARIANT] [-D key=value ...] [--spp N] [-s SENSORS]
+[--passes K]``
     Load a Mitsuba XML scene with the given parameters (``-D iso=40`` sets the scene's
     ``$iso``; ``--spp N`` is ``-D spp=N``), render it, write the EXR and an sRGB 8-bit
     PNG preview beside it (same stem), and report load and first-render times.
+    ``-s 0,2`` or ``-s all`` renders several sensors to ``out_0.exr``, ``out_2.exr``.
+    ``--passes K`` splits each sensor's N samples per pixel into K passes with seeds
+    0..K-1 (the first ``N mod K`` passes take one sample more) and writes their mean
+    weighted by samples; on a terminal, a progress line on stderr shows the pass,
+    elapsed time and ETA.
 
 ``info VOLUME``
     Dimensions, spacing, value range and a text histogram of a volume file, with
@@ -26,6 +32,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from .progress import Progress
 
 PROG = "isomitsuba"
 DEFAULT_VARIANT = "llvm_ad_rgb"
@@ -95,6 +103,71 @@ def _parse_defines(defines, spp) -> dict[str, str]:
     return params
 
 
+def _parse_sensors(text: str, count: int, scene_path) -> list[int]:
+    """Sensor indices from ``-s``: ``"1"``, ``"0,2"`` or ``"all"``, in the order given."""
+    if text.strip() == "all":
+        return list(range(count))
+    try:
+        indices = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise CLIError(f"-s expects a sensor index, indices separated by commas or 'all', "
+                       f"got {text!r}") from None
+    for i in indices:
+        if not 0 <= i < count:
+            raise CLIError(f"{scene_path}: sensor index {i} out of range: the scene "
+                           f"has {count} sensor(s), 0..{count - 1}")
+        if indices.count(i) > 1:
+            raise CLIError(f"-s lists sensor {i} twice")
+    return indices
+
+
+def split_samples(spp: int, passes: int) -> list[int]:
+    """Samples per pixel of each pass: ``spp`` split as evenly as possible, the passes
+    with one sample more first (10 in 4 passes: 3, 3, 2, 2)."""
+    q, r = divmod(spp, passes)
+    return [q + 1] * r + [q] * (passes - r)
+
+
+def _render_passes(scene, sensor, shares, progress, what):
+    """Render ``sensor`` once per entry of ``shares`` (its samples per pixel; pass i with
+    seed i) and return the film's bitmap averaged over the passes, weighted by samples,
+    and the samples per pixel taken in all.
+
+    Each pass's film is normalised by its own filter weights, so weighting by samples is
+    exact for a box filter and exact in expectation for wider ones. The weights are the
+    counts the sampler really took (a ``stratified`` sampler rounds to a square)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    total, samples = None, 0
+    for i, spp in enumerate(shares):
+        progress.start(f"{what}pass {i + 1}/{len(shares)}")
+        dr.eval(mi.render(scene, sensor=sensor, seed=i, spp=spp))
+        dr.sync_thread()
+        progress.finish()
+        # The film's bitmap keeps the channel names (AOVs of isoaov: "dd.T", "nn.X", ...)
+        bitmap = sensor.film().bitmap()
+        n = sensor.sampler().sample_count()
+        image = np.array(bitmap, dtype=np.float64) * n
+        total = image if total is None else total + image
+        samples += n
+    # One pass gives back exactly its own image: float64 (a n) / n == a
+    names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
+    mean = mi.Bitmap((total / samples).astype(np.float32), bitmap.pixel_format(), names)
+    return mean, samples
+
+
+def _write(bitmap, out_exr: Path, out_png: Path):
+    """The EXR as is, and an sRGB 8-bit preview of its RGB channels."""
+    import mitsuba as mi
+
+    out_exr.parent.mkdir(parents=True, exist_ok=True)
+    bitmap.write(str(out_exr))
+    rgb = bitmap.split()[0][1] if len(bitmap.split()) > 1 else bitmap
+    rgb.convert(pixel_format=mi.Bitmap.PixelFormat.RGB, component_format=mi.Struct.Type.UInt8,
+                srgb_gamma=True).write(str(out_png))
+
+
 def _render(args) -> int:
     scene_path = Path(args.scene)
     if not scene_path.is_file():
@@ -102,10 +175,10 @@ def _render(args) -> int:
     out_exr = Path(args.output)
     if out_exr.suffix.lower() != ".exr":
         raise CLIError(f"output must be an .exr file, got {out_exr}")
-    out_png = out_exr.with_suffix(".png")
+    if args.passes < 1:
+        raise CLIError(f"--passes must be at least 1, got {args.passes}")
     params = _parse_defines(args.define, args.spp)
 
-    import drjit as dr
     import mitsuba as mi
 
     import isomitsuba
@@ -120,35 +193,46 @@ def _render(args) -> int:
     scene = mi.load_file(str(scene_path), **params)
     t_load = time.perf_counter() - t0
 
+    # ---------------- Check the sensors and passes before rendering any
     sensors = scene.sensors()
-    if not 0 <= args.sensor < len(sensors):
-        raise CLIError(f"{scene_path}: sensor index {args.sensor} out of range: the scene "
-                       f"has {len(sensors)} sensor(s), 0..{len(sensors) - 1}")
-    sensor = sensors[args.sensor]
-
-    # ---------------- Render (the first render includes JIT compilation)
-    t0 = time.perf_counter()
-    image = mi.render(scene, sensor=sensor)
-    dr.eval(image)
-    dr.sync_thread()
-    t_render = time.perf_counter() - t0
-
-    # ---------------- Write the EXR and its sRGB 8-bit preview
-    out_exr.parent.mkdir(parents=True, exist_ok=True)
-    # The film's bitmap keeps the channel names (AOVs of isoaov: "dd.T", "nn.X", ...)
-    bitmap = sensor.film().bitmap()
-    bitmap.write(str(out_exr))
-    rgb = bitmap.split()[0][1] if len(bitmap.split()) > 1 else bitmap
-    rgb.convert(pixel_format=mi.Bitmap.PixelFormat.RGB, component_format=mi.Struct.Type.UInt8,
-                srgb_gamma=True).write(str(out_png))
-
-    film = sensor.film()
-    width, height = film.size()
-    spp = sensor.sampler().sample_count()
+    indices = _parse_sensors(args.sensor, len(sensors), scene_path)
+    # Read before any render: rendering sets the sampler's count, and sensors with equal
+    # sampler descriptions share one sampler
+    spps = {i: sensors[i].sampler().sample_count() for i in indices}
+    for i, spp in spps.items():
+        if args.passes > spp:
+            raise CLIError(f"--passes {args.passes} is more than the {spp} samples per pixel "
+                           f"of sensor {i}: each pass takes at least one sample (raise "
+                           f"--spp or lower --passes)")
     print(f"{PROG}: loaded {scene_path} in {t_load:.2f} s ({args.variant})")
-    print(f"{PROG}: rendered {width}x{height} at {spp} spp in {t_render:.2f} s "
-          f"(first render: includes JIT compilation, or loading from Dr.Jit's kernel cache)")
-    print(f"{PROG}: wrote {out_exr} (linear float EXR) and {out_png} (sRGB 8-bit preview)")
+
+    # ---------------- Render and write each sensor (the first render includes JIT
+    # compilation); several sensors go to OUT_<index>.exr
+    progress = Progress(len(indices) * args.passes, prefix=f"{PROG}: ")
+    try:
+        for k, i in enumerate(indices):
+            sensor = sensors[i]
+            exr = out_exr if len(indices) == 1 else out_exr.with_stem(f"{out_exr.stem}_{i}")
+            png = exr.with_suffix(".png")
+            what = f"sensor {i} ({k + 1}/{len(indices)}), " if len(indices) > 1 else ""
+            shares = split_samples(spps[i], args.passes)
+
+            t0 = time.perf_counter()
+            bitmap, spp = _render_passes(scene, sensor, shares, progress, what)
+            t_render = time.perf_counter() - t0
+            _write(bitmap, exr, png)
+
+            progress.clear()
+            width, height = sensor.film().size()
+            label = f"sensor {i}: " if len(indices) > 1 else ""
+            passes = f" in {args.passes} passes" if args.passes > 1 else ""
+            note = ("first render: includes JIT compilation, or loading from Dr.Jit's kernel "
+                    "cache" if k == 0 else "")
+            print(f"{PROG}: {label}rendered {width}x{height} at {spp} spp{passes} in "
+                  f"{t_render:.2f} s" + (f" ({note})" if note else ""))
+            print(f"{PROG}: wrote {exr} (linear float EXR) and {png} (sRGB 8-bit preview)")
+    finally:                        # an error or ^C leaves no half-written line
+        progress.clear()
     return 0
 
 
@@ -271,10 +355,15 @@ def _parser() -> argparse.ArgumentParser:
                         help=f"Mitsuba variant (default: {DEFAULT_VARIANT})")
     render.add_argument("-D", dest="define", action="append", metavar="KEY=VALUE",
                         help="scene parameter, as $KEY in the XML (repeatable)")
-    render.add_argument("-s", "--sensor", type=int, default=0, metavar="INDEX",
-                        help="index of the sensor to render, in scene order (default 0)")
+    render.add_argument("-s", "--sensor", default="0", metavar="INDEX[,INDEX...]|all",
+                        help="sensor(s) to render, by index in scene order (default 0); "
+                             "several write OUT_<index>.exr")
     render.add_argument("--spp", type=int, metavar="N",
                         help="samples per pixel: same as -D spp=N (the scene must use $spp)")
+    render.add_argument("--passes", type=int, default=1, metavar="K",
+                        help="render each sensor in K passes of about N/K samples with "
+                             "different seeds and write their mean; progress on a terminal "
+                             "(default 1)")
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=argparse.SUPPRESS)
     render.set_defaults(func=_render)

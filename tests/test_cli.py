@@ -1,7 +1,8 @@
 """Tests of the command line (``python -m isomitsuba.cli``), run as a subprocess from the
 repository root, as ``make demo`` runs it.
 
-Renders are 64 x 64 (``-D resx=64 -D resy=64``) to keep the file at a few seconds.
+Renders are 64 x 64 (``-D resx=64 -D resy=64``) to keep the file at a few seconds; the
+tests of ``--passes`` and ``-s`` render a 24 x 24 path-traced scene written inline.
 """
 
 import subprocess
@@ -126,3 +127,147 @@ def test09_sensor_index_out_of_range(tmp_path):
     proc = cli("render", SCENE, "-o", tmp_path / "b.exr", *SMALL, "-s", "3")
     assert proc.returncode == 2
     assert "sensor index 3 out of range: the scene has 1 sensor(s), 0..0" in proc.stderr
+
+
+# ------------------------------------------------------------------ passes and sensors
+# A small noisy scene for --passes and -s: a diffuse sphere on a floor under a constant
+# sky, path traced, with two sensors of different film sizes (no data files needed)
+TWO_SENSORS = """<scene version="3.0.0">
+    <default name="spp" value="16"/>
+    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective">
+        <transform name="to_world"><lookat origin="0, -4, 1" target="0, 0, 0" up="0, 0, 1"/>
+        </transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="24"/>
+            <integer name="height" value="24"/><rfilter type="box"/></film>
+    </sensor>
+    <sensor type="perspective">
+        <transform name="to_world"><lookat origin="4, 0, 1" target="0, 0, 0" up="0, 0, 1"/>
+        </transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="16"/>
+            <integer name="height" value="12"/><rfilter type="box"/></film>
+    </sensor>
+    <emitter type="constant"/>
+    <shape type="sphere"><bsdf type="diffuse"/></shape>
+    <shape type="rectangle"><transform name="to_world"><scale value="3"/><translate z="-1"/>
+        </transform><bsdf type="diffuse"/></shape>
+</scene>
+"""
+
+
+@pytest.fixture(scope="module")
+def two_sensors(tmp_path_factory):
+    path = tmp_path_factory.mktemp("scene") / "two.xml"
+    path.write_text(TWO_SENSORS)
+    return path
+
+
+@pytest.fixture(scope="module")
+def mods():
+    import isomitsuba
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import mitsuba as mi
+    return mi
+
+
+def read_exr(mi, path):
+    return np.array(mi.Bitmap(str(path)))
+
+
+def cli_on_tty(*args, timeout=120):
+    """Run the CLI with stderr on a pseudo-terminal; return (returncode, stderr text)."""
+    import os
+    import pty
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "isomitsuba.cli", *map(str, args)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=slave)
+    os.close(slave)
+    chunks = []
+    while True:                     # until the child closes the terminal (EIO on Linux)
+        try:
+            data = os.read(master, 4096)
+        except OSError:
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    return proc.wait(timeout=timeout), b"".join(chunks).decode()
+
+
+def test10_split_samples():
+    from isomitsuba.cli import split_samples
+    assert split_samples(10, 4) == [3, 3, 2, 2]
+    assert split_samples(16, 4) == [4] * 4
+    assert split_samples(5, 1) == [5] and split_samples(3, 3) == [1, 1, 1]
+
+
+@needs_llvm
+def test11_one_pass_is_the_plain_render(mods, two_sensors, tmp_path):
+    """--passes 1 (the default) writes exactly what one mi.render call gives."""
+    mi = mods
+    proc = cli("render", two_sensors, "-o", tmp_path / "a.exr")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    assert "rendered 24x24 at 16 spp in" in proc.stdout and "passes" not in proc.stdout
+    scene = mi.load_file(str(two_sensors))
+    mi.render(scene)
+    expected = np.array(scene.sensors()[0].film().bitmap())
+    assert np.array_equal(read_exr(mi, tmp_path / "a.exr"), expected)
+
+
+@needs_llvm
+def test12_passes_average_within_noise(mods, two_sensors, tmp_path):
+    """16 spp in 4 passes of 4 (other seeds) is another 16-spp estimate: as far from a
+    2048-spp reference as the single pass is (measured over 8 seed sets: ratio of mean
+    absolute errors 0.90..1.10), and no copy of one pass (that would be ~2x as far)."""
+    mi = mods
+    one = cli("render", two_sensors, "-o", tmp_path / "one.exr", "-s", "all")
+    four = cli("render", two_sensors, "-o", tmp_path / "four.exr", "-s", "all",
+               "--passes", "4")
+    assert one.returncode == 0 and four.returncode == 0, four.stderr
+    assert four.stderr == ""                              # not a terminal: quiet
+    assert "sensor 1: rendered 16x12 at 16 spp in 4 passes" in four.stdout
+    scene = mi.load_file(str(two_sensors))
+    for i, shape in ((0, (24, 24, 3)), (1, (12, 16, 3))):
+        ref = np.array(mi.render(scene, sensor=i, seed=1000, spp=2048))
+        a, b = (read_exr(mi, tmp_path / f"{stem}_{i}.exr") for stem in ("one", "four"))
+        assert a.shape == b.shape == shape
+        assert not np.array_equal(a, b)
+        ratio = np.abs(b - ref).mean() / np.abs(a - ref).mean()
+        assert 0.75 < ratio < 1.33, (i, ratio)
+        assert np.allclose(b.mean(), ref.mean(), rtol=0.02)
+
+
+@needs_llvm
+def test13_uneven_passes_and_progress_on_a_terminal(two_sensors, tmp_path):
+    """10 spp in 4 passes takes all 10 samples; on a terminal stderr shows each pass,
+    rewritten in place, and the line is blanked at the end."""
+    rc, err = cli_on_tty("render", two_sensors, "-o", tmp_path / "t.exr", "--spp", "10",
+                         "--passes", "4")
+    assert rc == 0, err
+    for k in range(1, 5):
+        assert f"pass {k}/4  elapsed" in err
+    assert "ETA ?" in err and "\r" in err and "\n" not in err.strip()
+    assert (tmp_path / "t.exr").is_file()
+    proc = cli("render", two_sensors, "-o", tmp_path / "p.exr", "--spp", "10",
+               "--passes", "4")
+    assert "rendered 24x24 at 10 spp in 4 passes" in proc.stdout and proc.stderr == ""
+
+
+@pytest.mark.parametrize("extra,msg", [
+    (["--passes", "0"], "--passes must be at least 1, got 0"),
+    (["--passes", "17"], "--passes 17 is more than the 16 samples per pixel of sensor 0"),
+    (["--spp", "2", "--passes", "3", "-s", "1"], "the 2 samples per pixel of sensor 1"),
+    (["-s", "0,x"], "-s expects a sensor index"),
+    (["-s", "1,1"], "-s lists sensor 1 twice"),
+    (["-s", "0,2"], "sensor index 2 out of range: the scene has 2 sensor(s), 0..1")])
+def test14_bad_passes_and_sensors(two_sensors, tmp_path, extra, msg):
+    if extra[:2] != ["--passes", "0"] and not llvm_ok():
+        pytest.skip("no libLLVM >= 17 for llvm_ad_rgb")
+    proc = cli("render", two_sensors, "-o", tmp_path / "x.exr", *extra)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("isomitsuba: error:") and msg in proc.stderr, proc.stderr
+    assert proc.stdout == "" and not list(tmp_path.glob("x*"))
