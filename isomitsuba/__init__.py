@@ -25,6 +25,9 @@ _VARIANT_MODULES = (
     "isomitsuba.integrators.direct",
     "isomitsuba.integrators.path",
     "isomitsuba.integrators.aov",
+    "isomitsuba.samplers.subpixel",
+    "isomitsuba.hitreuse",
+    "isomitsuba.integrators.multisample",
 )
 
 

@@ -343,8 +343,20 @@ class IsoSurface:
         or samples for ``march``): the cost measure of the benchmarks."""
         return self._trace(ray, active)[1]
 
-    def _trace(self, ray, active):
-        """(preliminary intersection, traversal steps) of ``ray``."""
+    def ray_intersect_block(self, ray, cell, radius=1, active=True):
+        """First hit of ``ray`` among the cells within ``radius`` cells (Chebyshev) of
+        ``cell`` (the node index a hit reports as ``prim_index``), ``t = inf`` where
+        none: the direct intersection of the study's hit-reuse multisampling, which
+        tests sub-pixel rays against the cells around the pixel's primary hit only."""
+        nx, ny, _ = self.volume.shape_xyz
+        c = mi.Vector3d(mi.Vector3i(cell % nx, (cell // nx) % ny, cell // (nx * ny)))
+        top = mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
+        box = (dr.maximum(c - radius, 0), dr.minimum(c + (radius + 1), top))
+        return self._trace(ray, active, box)[0]
+
+    def _trace(self, ray, active, box=None):
+        """(preliminary intersection, traversal steps) of ``ray``; ``box`` (grid-space
+        corners, per lane) limits the search to a part of the grid."""
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -356,10 +368,12 @@ class IsoSurface:
         d64 = d64 * dr.rcp(d_len)
 
         # ---- Clip the ray to the grid box [0, n-1]^3 (float64, once per ray)
-        hi = mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
+        lo, hi = mi.Vector3d(0), mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
+        if box is not None:
+            lo, hi = box
         inv_d = dr.rcp(d64)
-        t0, t1 = (0 - o64) * inv_d, (hi - o64) * inv_d
-        inside = (o64 >= 0) & (o64 <= hi)
+        t0, t1 = (lo - o64) * inv_d, (hi - o64) * inv_d
+        inside = (o64 >= lo) & (o64 <= hi)
         t_min = dr.select(d64 == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
         t_max = dr.select(d64 == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
         t_near = dr.maximum(dr.max(t_min), 0)

@@ -66,7 +66,12 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
 
         # ---------------------- Primary hit over all shapes ----------------------
         si = bridge.ray_intersect(scene, ray, isos, active)
-        valid = active & si.is_valid()
+        return self.shade(scene, sampler, ray, si, isos, active), active & si.is_valid(), []
+
+    def shade(self, scene, sampler, ray, si, isos, active=True):
+        """Radiance towards ``ray`` from its hit ``si`` (found by any means: the
+        ``multisample`` integrator shades its candidate hits with this)."""
+        valid = mi.Bool(active) & si.is_valid()
 
         # ---------------------- Directly visible emitters ------------------------
         result = mi.Spectrum(0)
@@ -78,7 +83,7 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
             result += self._phong(scene, sampler, si, bsdf, ray, isos, valid)
         else:
             result += self._bsdf(scene, sampler, si, bsdf, isos, valid)
-        return result, valid, []
+        return result
 
     def _visible(self, scene, si, ds, isos, active):
         """Shadow test from ``si`` to the emitter sample ``ds``."""

@@ -1,0 +1,161 @@
+"""Candidate sets for the study's hit-reuse multisampling, and the direct intersection of
+rays with them (never with the whole scene).
+
+A pixel's primary ray hits a triangle of a native mesh or a cell of an iso-surface. The
+sub-pixel rays of that pixel are then intersected only with
+
+* **meshes**: the triangles hit by the primary rays of the pixel and its neighbours
+  (a (2r+1)^2 pixel neighbourhood, duplicates tested once), Moller-Trumbore in float32
+  on a world-space copy of the scene's triangles;
+* **iso-surfaces**: the (2r+1)^3 cells around the cell its own primary ray hit (or, if
+  that ray missed the iso-surface, the first neighbour's that did, centre first), by
+  the shape's own traversal limited to that block
+  (:meth:`~isomitsuba.shape.IsoSurface.ray_intersect_block`).
+
+Only mesh triangles and iso-surface cells are candidates: a native analytic shape
+(``sphere``, ``rectangle``, ...) cannot be hit by a sub-ray except through the
+fallback traversal.
+
+Pixel buffers are flat, row-major (index ``x + width * y``), as the film's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+MISS = 0xFFFFFFFF          # "no candidate" in UInt32 buffers
+EDGE_MARGIN = 1e-5         # barycentric slack of the triangle test (closes float32 cracks)
+
+
+def registry_id(shape) -> mi.UInt32:
+    """Dr.Jit's registry index of a shape (or a ``ShapePtr`` array): the value a
+    ``ShapePtr`` holds in JIT variants."""
+    ptr = shape if isinstance(shape, mi.ShapePtr) else mi.ShapePtr(shape)
+    return dr.reinterpret_array(mi.UInt32, ptr)
+
+
+@dataclass
+class TriangleTable:
+    """World-space triangles of every mesh of a scene, one global index per triangle.
+
+    ``first[r]`` is the global index of the first triangle of the mesh whose registry
+    index is ``r`` (``MISS`` for shapes that are not candidate meshes); triangle ``g``
+    belongs to mesh number ``owner[g]``, whose first triangle is ``start[owner[g]]``."""
+    vertices: mi.Float         # (x, y, z) per vertex, flat
+    faces: mi.UInt32           # 3 global vertex indices per triangle, flat
+    first: mi.UInt32           # by registry index
+    owner: mi.UInt32           # mesh number of each triangle
+    start: mi.UInt32           # by mesh number
+    shapes: mi.ShapePtr        # by mesh number
+    count: int
+
+    @classmethod
+    def of_scene(cls, scene) -> TriangleTable:
+        meshes = [s for s in scene.shapes()
+                  if s.is_mesh() and not hasattr(s, "isosurface") and s.face_count() > 0]
+        verts, faces, owner, start, first_by_reg = [], [], [], [], {}
+        n_verts = n_faces = 0
+        for number, mesh in enumerate(meshes):
+            params = mi.traverse(mesh)
+            v = np.array(params["vertex_positions"], dtype=np.float32)
+            f = np.array(params["faces"], dtype=np.uint32).reshape(-1, 3)
+            verts.append(v)
+            faces.append(f.ravel() + n_verts)
+            owner.append(np.full(len(f), number, dtype=np.uint32))
+            first_by_reg[int(registry_id(mesh)[0])] = n_faces
+            start.append(n_faces)
+            n_verts += len(v) // 3
+            n_faces += len(f)
+        size = max(first_by_reg, default=0) + 1
+        first = np.full(size, MISS, dtype=np.uint32)
+        for reg, offset in first_by_reg.items():
+            first[reg] = offset
+
+        def cat(parts, dtype):
+            return np.concatenate(parts).astype(dtype) if parts else np.zeros(1, dtype)
+        table = cls(vertices=dr.copy(mi.Float(cat(verts, np.float32))),
+                    faces=dr.copy(mi.UInt32(cat(faces, np.uint32))),
+                    first=dr.copy(mi.UInt32(first)),
+                    owner=dr.copy(mi.UInt32(cat(owner, np.uint32))),
+                    start=dr.copy(mi.UInt32(np.array(start or [0], dtype=np.uint32))),
+                    shapes=mi.ShapePtr(meshes) if meshes else dr.zeros(mi.ShapePtr, 1),
+                    count=n_faces)
+        dr.eval(table.vertices, table.faces, table.first, table.owner, table.start)
+        return table
+
+    def index_of(self, si) -> mi.UInt32:
+        """Global triangle index of the mesh hits in ``si`` (``MISS`` elsewhere)."""
+        reg = registry_id(si.shape)
+        known = si.is_valid() & (reg < dr.width(self.first))
+        first = dr.gather(mi.UInt32, self.first, reg, known)
+        return dr.select(known & (first != MISS), first + si.prim_index, MISS)
+
+    def intersect(self, ray, tri, active):
+        """Moller-Trumbore intersection of ``ray`` with triangle ``tri`` (global index):
+        ``(hit, t, b1, b2)`` with barycentrics as Mitsuba's meshes define them."""
+        active = mi.Bool(active) & (tri != MISS)
+        p = [mi.Point3f([dr.gather(mi.Float, self.vertices,
+                                   3 * dr.gather(mi.UInt32, self.faces, 3 * tri + k, active)
+                                   + a, active) for a in range(3)]) for k in range(3)]
+        e1, e2 = p[1] - p[0], p[2] - p[0]
+        pv = dr.cross(ray.d, e2)
+        det = dr.dot(e1, pv)
+        inv = dr.rcp(det)
+        tv = ray.o - p[0]
+        b1 = dr.dot(tv, pv) * inv
+        qv = dr.cross(tv, e1)
+        b2 = dr.dot(ray.d, qv) * inv
+        t = dr.dot(e2, qv) * inv
+        # Moller-Trumbore is not watertight (Embree is): a ray on an edge that two
+        # candidates share can fail both tests by rounding, so edges get a margin
+        e = EDGE_MARGIN
+        hit = (active & (det != 0) & (b1 >= -e) & (b2 >= -e) & (b1 + b2 <= 1 + e)
+               & (t > 0) & (t <= ray.maxt))
+        return hit, t, b1, b2
+
+    def preliminary(self, t, tri, b1, b2, hit):
+        """A ``PreliminaryIntersection3f`` on triangle ``tri``, so that the mesh itself
+        computes the surface interaction (normals, UVs, BSDF) as for a scene hit."""
+        pi = dr.zeros(mi.PreliminaryIntersection3f)
+        mesh = dr.gather(mi.UInt32, self.owner, tri, hit)
+        first = dr.gather(mi.UInt32, self.start, mesh, hit)
+        pi.valid = hit
+        pi.t = dr.select(hit, t, dr.inf)
+        pi.prim_uv = mi.Point2f(b1, b2)
+        pi.prim_index = dr.select(hit, tri - first, 0)
+        pi.shape = dr.gather(mi.ShapePtr, self.shapes, mesh, hit)
+        return pi
+
+
+def neighbourhood(width: int, height: int, pixel, radius: int):
+    """Flat indices of the pixels within ``radius`` (Chebyshev) of ``pixel``, clamped to
+    the image, centre first (a list of ``(2 radius + 1)^2`` UInt32 arrays)."""
+    x, y = mi.Int32(pixel % width), mi.Int32(pixel // width)
+    offsets = [(0, 0)] + [(dx, dy) for dy in range(-radius, radius + 1)
+                          for dx in range(-radius, radius + 1) if (dx, dy) != (0, 0)]
+    return [mi.UInt32(dr.clip(x + dx, 0, width - 1) + width * dr.clip(y + dy, 0, height - 1))
+            for dx, dy in offsets]
+
+
+def nearest_triangle(table: TriangleTable, ray, candidates, active):
+    """Closest hit of ``ray`` over the candidate triangles (UInt32 arrays, ``MISS`` for
+    none; an index equal to an earlier candidate is tested once). Returns a
+    ``PreliminaryIntersection3f`` and the number of distinct triangles tested."""
+    best_t, best_tri = mi.Float(dr.inf), mi.UInt32(MISS)
+    best_b1, best_b2 = mi.Float(0), mi.Float(0)
+    tested = mi.UInt32(0)
+    for i, tri in enumerate(candidates):
+        fresh = mi.Bool(active) & (tri != MISS)
+        for earlier in candidates[:i]:
+            fresh &= tri != earlier
+        hit, t, b1, b2 = table.intersect(ray, tri, fresh)
+        closer = hit & (t < best_t)
+        best_t = dr.select(closer, t, best_t)
+        best_tri = dr.select(closer, tri, best_tri)
+        best_b1, best_b2 = dr.select(closer, b1, best_b1), dr.select(closer, b2, best_b2)
+        tested += dr.select(fresh, 1, 0)
+    return table.preliminary(best_t, best_tri, best_b1, best_b2, best_tri != MISS), tested

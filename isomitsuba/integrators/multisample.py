@@ -1,0 +1,224 @@
+"""``multisample``: the study's multisampling modes, with its hit-reuse scheme.
+
+.. list-table::
+   :header-rows: 1
+
+   * - Parameter
+     - Type
+     - Description
+   * - mode
+     - string
+     - ``single``: one ray through each pixel centre; ``supersample``: every sub-pixel
+       ray through the scene (Embree's BVH and the iso-surface traversal);
+       ``hitreuse``: the study's scheme, sub-pixel rays intersected only with the
+       candidates stored by the primary rays (``isomitsuba/hitreuse.py``): a sub-ray
+       that misses them all sees the background; ``fallback``: ``hitreuse``, and a
+       sub-ray that misses every candidate traverses the scene. (Default: ``hitreuse``)
+   * - radius
+     - integer
+     - Candidate neighbourhood: primary hits of the (2r+1)^2 pixels around the pixel
+       (meshes), the (2r+1)^3 cells around the hit cell (iso-surfaces). (Default: 1)
+   * - pass_samples
+     - integer
+     - Sub-pixel samples per pixel traced in one wavefront; larger counts run in
+       passes (memory). (Default: 16)
+   * - record_hits
+     - boolean
+     - Record which shapes any ray hit (:attr:`MultisampleIntegrator.stats`), to count
+       small objects that a mode loses. Off for timings. (Default: false)
+   * - shading, ambient, specular, exponent, shadows, hide_emitters
+     - -
+     - Shading of each hit, as ``isodirect`` (shadows default to false: the study's
+       local illumination).
+
+Sub-pixel positions come from the sensor's sampler, normally ``subpixel`` (``regular``
+or ``jittered``, n x n); the pixel value is the mean of its samples (the study's box
+average), whatever the film's filter. Each primary ray of ``hitreuse`` / ``fallback``
+goes through the scene once per pixel and is not itself shaded. The render returns
+the image as a ``TensorXf`` of shape (height, width, 3); the film is not used
+otherwise.
+
+In XML::
+
+    <integrator type="multisample"><string name="mode" value="fallback"/></integrator>
+    <sensor type="perspective"> ...
+        <sampler type="subpixel"><string name="pattern" value="regular"/></sampler>
+    </sensor>
+"""
+
+from __future__ import annotations
+
+import time
+
+import drjit as dr
+import mitsuba as mi
+
+from .. import hitreuse
+from ..errors import ParameterError, check_choice
+from ..samplers.subpixel import SubpixelSampler
+from . import bridge
+from .direct import IsoDirectIntegrator
+
+MODES = ("single", "supersample", "hitreuse", "fallback")
+SHADING_PARAMETERS = ("shading", "ambient", "specular", "exponent", "shadows",
+                      "hide_emitters")
+
+
+class MultisampleIntegrator(mi.SamplingIntegrator):
+    """Single-ray, supersampled and hit-reuse rendering (see module doc)."""
+
+    def __init__(self, props):
+        super().__init__(props)
+        self.mode = check_choice("mode", str(props.get("mode", "hitreuse")), MODES)
+        self.radius = int(props.get("radius", 1))
+        self.pass_samples = int(props.get("pass_samples", 16))
+        if not 0 <= self.radius <= 3:
+            raise ParameterError(f"multisample: radius must be in 0..3, got {self.radius}")
+        if self.pass_samples < 1:
+            raise ParameterError(f"multisample: pass_samples must be >= 1, got "
+                                 f"{self.pass_samples}")
+        self.record_hits = bool(props.get("record_hits", False))
+        shading = mi.Properties()
+        shading["shadows"] = False
+        for key in SHADING_PARAMETERS:
+            if key in props:
+                shading[key] = props[key]
+        self.shader = IsoDirectIntegrator(shading)
+        self._table = None                 # (scene, TriangleTable), built on first use
+        self.stats = {}
+
+    # ------------------------------------------------------------------ render
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        film = sensor.film()
+        width, height = (int(v) for v in film.crop_size())
+        sampler = sensor.sampler().clone()
+        if spp:
+            sampler.set_sample_count(spp)
+        spp = 1 if self.mode == "single" else sampler.sample_count()
+        isos = bridge.isosurfaces(scene)
+        self.stats = {"mode": self.mode, "spp": spp, "fallback_rays": 0,
+                      "candidates_tested": 0.0, "table_s": 0.0}
+        seen = None
+        if self.record_hits:
+            ids = [int(hitreuse.registry_id(s)[0]) for s in scene.shapes()]
+            seen = dr.zeros(mi.Bool, max(ids, default=0) + 1)
+
+        reuse = self.mode in ("hitreuse", "fallback")
+        if reuse:
+            table = self._triangles(scene)
+            primary = self._primary(scene, sensor, film, isos, table)
+
+        total = dr.zeros(mi.Color3f, width * height)
+        for first in range(0, spp, self.pass_samples):
+            count = min(self.pass_samples, spp - first)
+            if isinstance(sampler, SubpixelSampler):
+                sampler.first_sample, sampler.pass_samples = first, count
+            sampler.seed(seed + first, width * height * count)
+            pixel = dr.arange(mi.UInt32, width * height * count) // count
+            offset = (mi.Point2f(0.5) if self.mode == "single"
+                      else mi.Point2f(sampler.next_2d()))
+            ray = self._camera_ray(sensor, film, pixel, offset)
+            if reuse:
+                si = self._reuse(scene, ray, pixel, width, height, isos, table, primary)
+            else:
+                si = bridge.ray_intersect(scene, ray, isos)
+            color = mi.Color3f(self.shader.shade(scene, sampler, ray, si, isos))
+            if seen is not None:
+                dr.scatter(seen, True, hitreuse.registry_id(si.shape), si.is_valid())
+            total += dr.block_sum(color, count) if count > 1 else color
+            dr.eval(total)
+        if seen is not None:
+            import numpy as np
+            self.stats["seen"] = set(np.flatnonzero(np.array(seen)).tolist())
+        image = total / spp
+        return mi.TensorXf(dr.ravel(image), shape=(height, width, 3))
+
+    def _camera_ray(self, sensor, film, pixel, offset):
+        """World rays through ``pixel`` (flat index into the crop) + ``offset`` (pixel
+        units), as Mitsuba's ``SamplingIntegrator`` samples the film."""
+        width = film.crop_size()[0]
+        xy = mi.Point2f(mi.Float(pixel % width), mi.Float(pixel // width)) + offset
+        xy += mi.Point2f(film.crop_offset())
+        ray, _ = sensor.sample_ray(mi.Float(sensor.shutter_open()), mi.Float(0.5),
+                                   xy / mi.Point2f(film.size()), mi.Point2f(0.5))
+        return mi.Ray3f(ray)
+
+    # ------------------------------------------------------------ candidates
+    def _triangles(self, scene):
+        """The scene's triangle table, built once per scene (its time in stats)."""
+        if self._table is None or self._table[0] is not scene:
+            t0 = time.perf_counter()
+            self._table = (scene, hitreuse.TriangleTable.of_scene(scene))
+            self.stats["table_s"] = time.perf_counter() - t0
+        return self._table[1]
+
+    def _primary(self, scene, sensor, film, isos, table):
+        """Per pixel, through its centre: the triangle hit (global index) and, for each
+        iso-surface, the cell hit (node index), ``MISS`` where none."""
+        width, height = (int(v) for v in film.crop_size())
+        pixel = dr.arange(mi.UInt32, width * height)
+        ray = self._camera_ray(sensor, film, pixel, mi.Point2f(0.5))
+        si = bridge.ray_intersect(scene, ray, isos)
+        triangles = table.index_of(si)
+        reg = hitreuse.registry_id(si.shape)
+        cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(iso._shape_ptr)),
+                           si.prim_index, hitreuse.MISS) for iso in isos]
+        dr.eval(triangles, cells)
+        return triangles, cells
+
+    def _reuse(self, scene, ray, pixel, width, height, isos, table, primary):
+        """The closest hit of each sub-pixel ray over its pixel's candidates; with
+        ``fallback``, rays that miss them all traverse the scene."""
+        triangles, cells = primary
+        around = hitreuse.neighbourhood(width, height, pixel, self.radius)
+        candidates = [dr.gather(mi.UInt32, triangles, q) for q in around]
+        pi, tested = hitreuse.nearest_triangle(table, ray, candidates, mi.Bool(True))
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, pi.is_valid())
+        si.t = dr.select(pi.is_valid(), si.t, dr.inf)
+        for iso, cell_of in zip(isos, cells):
+            cell = mi.UInt32(hitreuse.MISS)
+            for q in around:
+                cell = dr.select(cell == hitreuse.MISS, dr.gather(mi.UInt32, cell_of, q), cell)
+            clipped = mi.Ray3f(ray)
+            clipped.maxt = dr.minimum(ray.maxt, si.t)
+            has = cell != hitreuse.MISS
+            ipi = iso.ray_intersect_block(clipped, cell, self.radius, has)
+            closer = has & ipi.is_valid()
+            tested += dr.select(has, 1, 0)
+            si = dr.select(closer, iso.compute_surface_interaction(ray, ipi, active=closer), si)
+        # Escaped rays carry the world -d, as Mitsuba's own interactions do
+        si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
+        if self.record_hits:      # a sync point: not in timed renders
+            self.stats["candidates_tested"] += float(dr.sum(mi.Float(tested))[0])
+        if self.mode == "fallback":
+            si = self._fallback(scene, ray, si, isos)
+        return si
+
+    def _fallback(self, scene, ray, si, isos):
+        """Trace the rays that missed every candidate through the whole scene: only
+        those (compacted), so that the fallback costs what it traces."""
+        missed = ~si.is_valid()
+        index = dr.compress(missed)
+        n = dr.width(index)
+        self.stats["fallback_rays"] += n
+        if n == 0:
+            return si
+        found = bridge.ray_intersect(scene, dr.gather(mi.Ray3f, ray, index), isos)
+        dr.eval(found)
+        rank = dr.prefix_sum(mi.UInt32(missed))          # exclusive
+        return dr.select(missed, dr.gather(mi.SurfaceInteraction3f, found, rank, missed), si)
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        raise RuntimeError("multisample renders whole images (its hit-reuse needs the "
+                           "neighbouring pixels): call mi.render, not sample()")
+
+    def aov_names(self):
+        return []
+
+    def to_string(self):
+        return f"MultisampleIntegrator[mode={self.mode}, radius={self.radius}]"
+
+
+mi.register_integrator("multisample", lambda props: MultisampleIntegrator(props))

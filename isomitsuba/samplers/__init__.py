@@ -1,0 +1,1 @@
+"""Sampler plugins (one per module, registered on import)."""
