@@ -5,8 +5,9 @@ A pixel's primary ray hits a triangle of a native mesh or a cell of an iso-surfa
 sub-pixel rays of that pixel are then intersected only with
 
 * **meshes**: the triangles hit by the primary rays of the pixel and its neighbours
-  (a (2r+1)^2 pixel neighbourhood, duplicates tested once), Moller-Trumbore in float32
-  on a world-space copy of the scene's triangles;
+  (a (2r+1)^2 pixel neighbourhood; a per-pixel list of the distinct ones, built once
+  per frame, that each sub-ray loops over), Moller-Trumbore in float32 on a
+  world-space copy of the scene's triangles;
 * **iso-surfaces**: the (2r+1)^3 cells around the cell its own primary ray hit (or, if
   that ray missed the iso-surface, the first neighbour's that did, centre first), by
   the shape's own traversal limited to that block
@@ -141,21 +142,44 @@ def neighbourhood(width: int, height: int, pixel, radius: int):
             for dx, dy in offsets]
 
 
-def nearest_triangle(table: TriangleTable, ray, candidates, active):
-    """Closest hit of ``ray`` over the candidate triangles (UInt32 arrays, ``MISS`` for
-    none; an index equal to an earlier candidate is tested once). Returns a
-    ``PreliminaryIntersection3f`` and the number of distinct triangles tested."""
+def candidate_lists(triangles, width: int, height: int, radius: int):
+    """Per pixel, the distinct triangles its neighbourhood's primary rays hit: a flat
+    list of ``slots = (2 radius + 1)^2`` entries per pixel, filled from the front, and
+    the count. Built once per frame, so that each sub-ray loops over the distinct
+    candidates only (masked duplicates would still cost a test in a SIMD lane)."""
+    pixel = dr.arange(mi.UInt32, width * height)
+    around = neighbourhood(width, height, pixel, radius)
+    slots = len(around)
+    lists = dr.full(mi.UInt32, MISS, slots * width * height)
+    count = mi.UInt32(0)
+    seen = []
+    for q in around:
+        tri = dr.gather(mi.UInt32, triangles, q)
+        fresh = tri != MISS
+        for earlier in seen:
+            fresh &= tri != earlier
+        dr.scatter(lists, tri, pixel * slots + count, fresh)
+        count += dr.select(fresh, 1, 0)
+        seen.append(tri)
+    dr.eval(lists, count)
+    return lists, count, slots
+
+
+@dr.syntax
+def nearest_triangle(table: TriangleTable, ray, lists, count, slots: int, pixel, active):
+    """Closest hit of ``ray`` over the ``count[pixel]`` candidate triangles of its
+    pixel (:func:`candidate_lists`), as a ``PreliminaryIntersection3f``."""
     best_t, best_tri = mi.Float(dr.inf), mi.UInt32(MISS)
     best_b1, best_b2 = mi.Float(0), mi.Float(0)
-    tested = mi.UInt32(0)
-    for i, tri in enumerate(candidates):
-        fresh = mi.Bool(active) & (tri != MISS)
-        for earlier in candidates[:i]:
-            fresh &= tri != earlier
-        hit, t, b1, b2 = table.intersect(ray, tri, fresh)
+    n = dr.gather(mi.UInt32, count, pixel, active)
+    i = mi.UInt32(0)
+    while dr.hint(i < n, max_iterations=slots, label="hitreuse_candidates"):
+        tri = dr.gather(mi.UInt32, lists, pixel * slots + i)
+        hit, t, b1, b2 = table.intersect(ray, tri, True)
         closer = hit & (t < best_t)
         best_t = dr.select(closer, t, best_t)
         best_tri = dr.select(closer, tri, best_tri)
-        best_b1, best_b2 = dr.select(closer, b1, best_b1), dr.select(closer, b2, best_b2)
-        tested += dr.select(fresh, 1, 0)
-    return table.preliminary(best_t, best_tri, best_b1, best_b2, best_tri != MISS), tested
+        best_b1 = dr.select(closer, b1, best_b1)
+        best_b2 = dr.select(closer, b2, best_b2)
+        i += 1
+    return table.preliminary(best_t, best_tri, best_b1, best_b2, best_tri != MISS)

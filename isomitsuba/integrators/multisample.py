@@ -127,6 +127,9 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             color = mi.Color3f(self.shader.shade(scene, sampler, ray, si, isos))
             if seen is not None:
                 dr.scatter(seen, True, hitreuse.registry_id(si.shape), si.is_valid())
+            # One kernel for the colour: block_sum reduces each channel on its own and
+            # would otherwise trace the whole pass three times
+            dr.eval(color)
             total += dr.block_sum(color, count) if count > 1 else color
             dr.eval(total)
         if seen is not None:
@@ -155,8 +158,9 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         return self._table[1]
 
     def _primary(self, scene, sensor, film, isos, table):
-        """Per pixel, through its centre: the triangle hit (global index) and, for each
-        iso-surface, the cell hit (node index), ``MISS`` where none."""
+        """Per pixel, through its centre: the triangle hit (global index), gathered into
+        the neighbourhood's candidate lists, and, for each iso-surface, the cell hit
+        (node index), ``MISS`` where none."""
         width, height = (int(v) for v in film.crop_size())
         pixel = dr.arange(mi.UInt32, width * height)
         ray = self._camera_ray(sensor, film, pixel, mi.Point2f(0.5))
@@ -166,49 +170,84 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(iso._shape_ptr)),
                            si.prim_index, hitreuse.MISS) for iso in isos]
         dr.eval(triangles, cells)
-        return triangles, cells
+        return hitreuse.candidate_lists(triangles, width, height, self.radius), cells
 
     def _reuse(self, scene, ray, pixel, width, height, isos, table, primary):
         """The closest hit of each sub-pixel ray over its pixel's candidates; with
         ``fallback``, rays that miss them all traverse the scene."""
-        triangles, cells = primary
-        around = hitreuse.neighbourhood(width, height, pixel, self.radius)
-        candidates = [dr.gather(mi.UInt32, triangles, q) for q in around]
-        pi, tested = hitreuse.nearest_triangle(table, ray, candidates, mi.Bool(True))
-        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, pi.is_valid())
-        si.t = dr.select(pi.is_valid(), si.t, dr.inf)
+        (lists, count, slots), cells = primary
+        mesh_pi = hitreuse.nearest_triangle(table, ray, lists, count, slots, pixel,
+                                            mi.Bool(True))
+        tested = dr.gather(mi.UInt32, count, pixel)
+        around = hitreuse.neighbourhood(width, height, pixel, self.radius) if isos else []
+        iso_pis, best_t = [], mesh_pi.t
         for iso, cell_of in zip(isos, cells):
             cell = mi.UInt32(hitreuse.MISS)
             for q in around:
                 cell = dr.select(cell == hitreuse.MISS, dr.gather(mi.UInt32, cell_of, q), cell)
-            clipped = mi.Ray3f(ray)
-            clipped.maxt = dr.minimum(ray.maxt, si.t)
             has = cell != hitreuse.MISS
-            ipi = iso.ray_intersect_block(clipped, cell, self.radius, has)
-            closer = has & ipi.is_valid()
+            ipi = iso.ray_intersect_block(self._clip(ray, best_t), cell, self.radius, has)
+            best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
+            iso_pis.append(ipi)
             tested += dr.select(has, 1, 0)
-            si = dr.select(closer, iso.compute_surface_interaction(ray, ipi, active=closer), si)
-        # Escaped rays carry the world -d, as Mitsuba's own interactions do
-        si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
         if self.record_hits:      # a sync point: not in timed renders
             self.stats["candidates_tested"] += float(dr.sum(mi.Float(tested))[0])
         if self.mode == "fallback":
-            si = self._fallback(scene, ray, si, isos)
-        return si
+            mesh_pi, iso_pis = self._fallback(scene, ray, mesh_pi, iso_pis, isos)
+        return self._surface(ray, mesh_pi, iso_pis, isos)
 
-    def _fallback(self, scene, ray, si, isos):
+    @staticmethod
+    def _clip(ray, t):
+        clipped = mi.Ray3f(ray)
+        clipped.maxt = dr.minimum(ray.maxt, t)
+        return clipped
+
+    def _scene_preliminary(self, scene, ray, isos):
+        """Preliminary hits through the whole scene: (native, [per iso-surface]), each
+        iso-surface's valid only where closer than everything before it."""
+        if bridge.has_native_shapes(scene):
+            mesh_pi = scene.ray_intersect_preliminary(ray, False, mi.Bool(True))
+        else:
+            mesh_pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(ray.o))
+            mesh_pi.t = mi.Float(dr.inf)
+        iso_pis, best_t = [], mesh_pi.t
+        for iso in isos:
+            ipi = iso.ray_intersect_preliminary(self._clip(ray, best_t))
+            best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
+            iso_pis.append(ipi)
+        return mesh_pi, iso_pis
+
+    def _fallback(self, scene, ray, mesh_pi, iso_pis, isos):
         """Trace the rays that missed every candidate through the whole scene: only
-        those (compacted), so that the fallback costs what it traces."""
-        missed = ~si.is_valid()
+        those (compacted), so that the fallback costs what it traces. Works on
+        preliminary hits (a few values per ray), evaluated once."""
+        missed = ~mesh_pi.is_valid()
+        for ipi in iso_pis:
+            missed &= ~ipi.is_valid()
+        # One kernel: the rays are stored with the hits, not recomputed per field
+        dr.eval(missed, mesh_pi, iso_pis, ray)
         index = dr.compress(missed)
         n = dr.width(index)
         self.stats["fallback_rays"] += n
         if n == 0:
-            return si
-        found = bridge.ray_intersect(scene, dr.gather(mi.Ray3f, ray, index), isos)
+            return mesh_pi, iso_pis
+        found = self._scene_preliminary(scene, dr.gather(mi.Ray3f, ray, index), isos)
         dr.eval(found)
         rank = dr.prefix_sum(mi.UInt32(missed))          # exclusive
-        return dr.select(missed, dr.gather(mi.SurfaceInteraction3f, found, rank, missed), si)
+        merge = lambda pi, f: dr.select(missed, dr.gather(  # noqa: E731
+            mi.PreliminaryIntersection3f, f, rank, missed), pi)
+        return merge(mesh_pi, found[0]), [merge(a, b) for a, b in zip(iso_pis, found[1])]
+
+    def _surface(self, ray, mesh_pi, iso_pis, isos):
+        """The surface interaction of the closest of the preliminary hits."""
+        si = mesh_pi.compute_surface_interaction(ray, mi.RayFlags.All, mesh_pi.is_valid())
+        si.t = dr.select(mesh_pi.is_valid(), si.t, dr.inf)
+        for iso, ipi in zip(isos, iso_pis):
+            closer = ipi.is_valid()
+            si = dr.select(closer, iso.compute_surface_interaction(ray, ipi, active=closer), si)
+        # Escaped rays carry the world -d, as Mitsuba's own interactions do
+        si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
+        return si
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         raise RuntimeError("multisample renders whole images (its hit-reuse needs the "
