@@ -271,3 +271,31 @@ def test14_bad_passes_and_sensors(two_sensors, tmp_path, extra, msg):
     assert proc.returncode == 2
     assert proc.stderr.startswith("isomitsuba: error:") and msg in proc.stderr, proc.stderr
     assert proc.stdout == "" and not list(tmp_path.glob("x*"))
+
+
+def test15_progress_line():
+    """The progress line is drawn only on a TTY, rewritten in place, and blanked."""
+    import io
+
+    from isomitsuba.progress import Progress, duration
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    for stream, drawn in ((Terminal(), True), (io.StringIO(), False)):
+        progress = Progress(2, prefix="x: ", stream=stream)
+        progress.start("pass 1/2")
+        progress.finish()
+        progress.start("pass 2/2")
+        progress.finish()
+        progress.clear()
+        text = stream.getvalue()
+        assert progress.eta() == 0
+        if not drawn:
+            assert text == ""
+            continue
+        assert text.startswith("\rx: pass 1/2  elapsed 0.0 s  ETA ?")
+        assert "\rx: pass 2/2  elapsed" in text and text.endswith("\r")
+        assert "\n" not in text
+    assert (duration(4.24), duration(75), duration(3725)) == ("4.2 s", "1:15", "1:02:05")
