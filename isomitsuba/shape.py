@@ -267,6 +267,11 @@ class IsoSurface:
         self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
         dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64)
 
+        # The largest world length of a unit grid step (spectral norm), for hit_error
+        self._stretch = float(np.linalg.norm(
+            np.array(self._grid_to_world_s.matrix, dtype=np.float64)[:3, :3], 2))
+        # World distance a spawned ray needs beyond 2 hit_error (see cell/__init__.py)
+        self.spawn_floor = self._method.spawn_floor * self._stretch
         self._grid = self._build_grid()
         self.set_iso(iso)
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
@@ -493,6 +498,36 @@ class IsoSurface:
         si.time = ray.time
         si.wavelengths = ray.wavelengths
         return si
+
+    def hit_error(self, si, active=True):
+        """World-space bound on the distance of the hit point ``si.p`` from the
+        iso-surface (what a spawned ray's origin must clear).
+
+        In the cell of the hit (``si.prim_index``), first order: the field's residual
+        at the point plus its float32 evaluation error (``4e-6`` of the cell's largest
+        ``|corner - iso|``, the backward error of ``docs/robustness.md``) over the
+        gradient, plus the rounding of the grid coordinates; capped at the cell
+        diagonal (every method's hit lies in a cell that the surface crosses). Times
+        the grid's largest world stretch, plus the float32 rounding of ``si.p``."""
+        active = mi.Bool(active)
+        nx, ny, _ = self.volume.shape_xyz
+        idx = si.prim_index
+        cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
+        p_grid = self._to_grid @ mi.Point3d(si.p)
+        u = dr.clip(mi.Vector3f(p_grid - mi.Vector3d(cell)), 0, 1)
+        c = self._grid.corners(cell, self._iso, active)
+        x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
+        y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]
+        f = dr.lerp(y[0], y[1], u.z)
+        scale = c[0]
+        for v in c:
+            scale = dr.maximum(scale, dr.abs(v))
+        g = dr.norm(mi.Vector3f(exact_gradient(c, u)))
+        coords = mi.Float(dr.max(dr.abs(p_grid)))
+        cells = dr.minimum((dr.abs(f) + 4e-6 * scale) / g, dr.sqrt(3)) + coords * 2.0 ** -22
+        cells = dr.select(dr.isfinite(cells), cells, dr.sqrt(3))
+        world = dr.max(dr.abs(si.p)) * 2.0 ** -23
+        return dr.select(active, cells * self._stretch + world, 0)
 
     def _corner_gradients(self, cell, active):
         nx, ny, _ = self.volume.shape_xyz

@@ -668,17 +668,23 @@ def direction_scale_cases(rng, exponent, n):
     return values, 5.0, o, f32(u * 10.0 ** exponent)
 
 
-def self_intersection(field, scale=1.0, camera=60.0, n=1000, seed=0, method="marmitt"):
+def self_intersection(field, scale=1.0, camera=60.0, n=1000, seed=0, method="marmitt",
+                      spawn="bound"):
     """pbrt-style reintersection test: hits of camera rays from ``camera`` cells away,
-    shadow/bounce rays spawned with Mitsuba's ``si.spawn_ray`` into the hemisphere on
-    the incoming side (30 % of them grazing, 1e-3 .. 3e-2 off the tangent plane), the
-    grid placed at world scale ``scale`` (cell size in world units).
+    shadow/bounce rays spawned into the hemisphere on the incoming side (30 % of them
+    grazing, 1e-3 .. 3e-2 off the tangent plane), the grid placed at world scale
+    ``scale`` (cell size in world units). ``spawn``: ``"bound"`` offsets by the hit's
+    error bound (``bridge.spawn_ray``, what the integrators use), ``"mitsuba"`` by
+    Mitsuba's ``si.spawn_ray``.
 
     Returns counts: ``wrong_side`` (the spawned origin lies on the far side of the
     surface, float64 field), ``self_hits`` (the spawned ray hits within 0.05 cells
     where the exact hit point's ray has no root there), the largest hit-point error
-    along the normal and the smallest offset / error ratio; and ``failed`` (indices).
+    along the normal, the smallest offset / error ratio, ``bound_violations`` (hits
+    farther from the exact point along the normal than ``IsoSurface.hit_error``),
+    the largest error / bound ratio and the median bound (cells); and ``failed``.
     """
+    from isomitsuba.integrators import bridge
     import drjit as dr
     import mitsuba as mi
     values = f32(field)
@@ -713,7 +719,11 @@ def self_intersection(field, scale=1.0, camera=60.0, n=1000, seed=0, method="mar
     lift = rng.uniform(1e-3, 3e-2, len(idx))
     w = np.where(graze[:, None], w - (np.sum(w * facing, axis=1) - lift)[:, None] * facing, w)
     w = f32(w / np.linalg.norm(w, axis=1, keepdims=True))
-    spawned = dr.gather(type(si), si, mi.UInt32(idx)).spawn_ray(mi.Vector3f(np.float32(w).T))
+    hit_si = dr.gather(type(si), si, mi.UInt32(idx))
+    wv = mi.Vector3f(np.float32(w).T)
+    spawned = (bridge.spawn_ray(hit_si, wv, [iso]) if spawn == "bound" else
+               hit_si.spawn_ray(wv))
+    bound = np.array(iso.hit_error(hit_si), dtype=np.float64)
     so = np.array(spawned.o, dtype=np.float64).T
     sd = np.array(spawned.d, dtype=np.float64).T
     ts = np.array(iso.ray_intersect_preliminary(spawned).t, dtype=np.float64)
@@ -729,11 +739,14 @@ def self_intersection(field, scale=1.0, camera=60.0, n=1000, seed=0, method="mar
     near = np.isfinite(ts) & (ts * np.linalg.norm(sd @ to_grid[:3, :3].T, axis=1) < 0.05)
     self_hit = near & ~np.isfinite(legit)
     err_n = np.abs(np.sum((p - exact_p) * facing, axis=1))
-    offset = (1 + np.abs(p).max(axis=1)) * OFFSET
+    offset = np.abs(np.sum((so - p) * facing, axis=1))
     return dict(n=len(idx), wrong_side=int(wrong_side.sum()), self_hits=int(self_hit.sum()),
                 max_error_cells=float(err_n.max() / scale),
                 min_offset_cells=float(offset.min() / scale),
                 min_ratio=float((offset / np.maximum(err_n, 1e-300)).min()),
+                bound_violations=int((err_n > bound).sum()),
+                max_error_over_bound=float((err_n / bound).max()),
+                median_bound_cells=float(np.median(bound) / scale),
                 failed=np.nonzero(self_hit)[0])
 
 
@@ -866,20 +879,32 @@ def grid_tables(args, methods, traversals, log):
     out.append("")
 
     # ---- Self-intersection
-    out += ["#### Self-intersection (sphere, `si.spawn_ray`, 1000 cases each)", "",
-            "| method | world scale | camera (cells) | spawned origin on the wrong side "
-            "| **self-hits** | max hit error along n (cells) | min offset (cells) "
-            "| min offset / error |", "|---|---|---|---|---|---|---|---|"]
+    out += ["#### Self-intersection (sphere, 1000 cases each)", "",
+            "Spawn `bound`: `bridge.spawn_ray` (the integrators'), origin offset by twice the "
+            "hit's error bound (`IsoSurface.hit_error`, at least the method's "
+            "`spawn_floor`); `mitsuba`: `si.spawn_ray`, `(1 + max|p|) * 8.9e-5` world units. "
+            "\"error / bound\": the hit's distance from the exact surface along the normal "
+            "over its bound (above 1: the first-order bound fails).", "",
+            "| method | world scale | camera (cells) | spawn | spawned origin on the wrong "
+            "side | **self-hits** | max hit error along n (cells) | min offset (cells) "
+            "| min offset / error | bound exceeded | max error / bound |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         for scale in (1e-3, 1.0, 1e3):
             for cam in (60.0, 1e4, 1e5, 1e6):
                 if m != "marmitt" and cam not in (60.0, 1e5):
                     continue
-                s = self_intersection(sphere_field(), scale, cam, method=m)
-                out.append(f"| `{m}` | {scale:g} | {cam:g} | {_pct(s['wrong_side'], s['n'])} "
-                           f"| **{_pct(s['self_hits'], s['n'])}** | {_g(s['max_error_cells'])} "
-                           f"| {_g(s['min_offset_cells'])} | {_g(s['min_ratio'])} |")
-                log(f"self {m} scale {scale:g} camera {cam:g}: {s['self_hits']}/{s['n']}")
+                for spawn in ("bound", "mitsuba"):
+                    s = self_intersection(sphere_field(), scale, cam, method=m, spawn=spawn)
+                    out.append(
+                        f"| `{m}` | {scale:g} | {cam:g} | {spawn} "
+                        f"| {_pct(s['wrong_side'], s['n'])} "
+                        f"| **{_pct(s['self_hits'], s['n'])}** | {_g(s['max_error_cells'])} "
+                        f"| {_g(s['min_offset_cells'])} | {_g(s['min_ratio'])} "
+                        f"| {_pct(s['bound_violations'], s['n'])} "
+                        f"| {_g(s['max_error_over_bound'])} |")
+                    log(f"self {m} scale {scale:g} camera {cam:g} {spawn}: "
+                        f"{s['self_hits']}/{s['n']}")
     out.append("")
     return out
 

@@ -163,8 +163,8 @@ def test05_rays_from_inside_hit_the_inside(mods):
 
 
 def test06_spawned_rays_do_not_hit_their_own_surface(mods):
-    """pbrt's reintersect test on the iso sphere: rays spawned from 1000 hits (outside,
-    then inside) into the sphere cross it to its far side; rays spawned out of it (and
+    """pbrt's reintersect test on the iso sphere: rays spawned (``bridge.spawn_ray``, as
+    the integrators do) from 1000 hits (outside, then inside) into the sphere cross it to its far side; rays spawned out of it (and
     shadow rays to points outside) meet nothing."""
     mi, dr = mods
     from isomitsuba.integrators import bridge
@@ -182,14 +182,16 @@ def test06_spawned_rays_do_not_hit_their_own_surface(mods):
         w = unit_vectors(rng, 1000)
         w = np.where(((w * n).sum(1) > 0)[:, None], -w, w)
         w = np.where((np.abs((w * n).sum(1)) < 0.05)[:, None], -n, w)
-        into = bridge.ray_intersect(scene, si.spawn_ray(mi.Vector3f(w.T)), isos, hit)
+        into = bridge.ray_intersect(scene, bridge.spawn_ray(si, mi.Vector3f(w.T), isos),
+                                    isos, hit)
         chord = -2 * (p * w).sum(1)                      # to the far side of |x| = |p|
         bad = hit & ~(np.array(into.is_valid()) & (np.array(into.t) > 0.5 * chord))
         assert not bad.any(), f"{side}: cases {np.flatnonzero(bad)[:10]} hit themselves"
-        out = bridge.ray_intersect(scene, si.spawn_ray(mi.Vector3f(-w.T)), isos, hit)
+        out = bridge.ray_intersect(scene, bridge.spawn_ray(si, mi.Vector3f(-w.T), isos),
+                                   isos, hit)
         bad = hit & np.array(out.is_valid())
         assert not bad.any(), f"{side}: cases {np.flatnonzero(bad)[:10]} hit themselves"
-        shadow = si.spawn_ray_to(mi.Point3f((p - w).T))
+        shadow = bridge.spawn_ray_to(si, mi.Point3f((p - w).T), isos)
         bad = hit & np.array(bridge.ray_test(scene, shadow, isos, hit))
         assert not bad.any(), f"{side}: cases {np.flatnonzero(bad)[:10]} are shadowed"
         si = into                                        # now from the inside
@@ -206,7 +208,7 @@ def refracted_twice(mi, scene, o, d):
         si = bridge.ray_intersect(scene, ray, isos)
         bs, _ = si.bsdf(ray).sample(ctx, si, mi.Float(0.999), mi.Point2f(0.5, 0.5))
         hits.append((np.array(si.is_valid()), np.array(si.wi.z), np.array(bs.sampled_type)))
-        ray = si.spawn_ray(si.to_world(bs.wo))
+        ray = bridge.spawn_ray(si, si.to_world(bs.wo), isos)
     return np.array(ray.o).T, np.array(ray.d).T, hits
 
 

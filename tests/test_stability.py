@@ -32,7 +32,8 @@ reason), each with a minimal reproduction:
   cells at step 1e-3);
 - test17: grid-space directions shorter than ~1e-11 or longer than ~1e13 cells per unit;
 - test18: schwarze's hits depend on the world units (length of the grid direction);
-- test21: self-intersection for cameras ~1e5 cells away (si.p rounding > spawn offset).
+- test21: self-intersection for cameras ~1e5 cells away (si.p rounding > spawn offset);
+  spawned rays now offset by the hit's own error bound (bridge.spawn_ray).
 
 Grid space: node (i, j, k) = data[k, j, i] at the point (i, j, k); directions and points
 (X, Y, Z); depth errors in cells.
@@ -689,30 +690,62 @@ def test20_watertight_every_traversal(mods, traversal):
 
 
 def _self_hit_params():
-    for scale in (1.0, 1000.0):
-        yield pytest.param(scale, 60.0, id=f"scale{scale:g}-camera60")
+    for scale in (1e-3, 1.0, 1000.0):
+        yield pytest.param("marmitt", scale, 60.0, id=f"marmitt-scale{scale:g}-camera60")
     # Fixed: si.p = ray(t) in float32 was off the surface by ~6e-8 * t along the ray
     # (0.004 cells for a camera 1e5 cells away, 12 % self-hits); the hit now carries
     # t's float32 residual and si.p is placed in float64 grid space
-    yield pytest.param(1.0, 1e5, id="scale1-camera1e5")
+    yield pytest.param("marmitt", 1.0, 1e5, id="marmitt-scale1-camera1e5")
+    for method in ("linear", "neubauer", "midpoint", "schwarze"):
+        yield pytest.param(method, 1.0, 60.0, id=f"{method}-scale1-camera60")
 
 
-@pytest.mark.parametrize("scale,camera", list(_self_hit_params()))
-def test21_no_self_intersection(mods, scale, camera):
+@pytest.mark.parametrize("method,scale,camera", list(_self_hit_params()))
+def test21_no_self_intersection(mods, method, scale, camera):
     """pbrt-style reintersection test, 1000 random cases: camera hits on the sphere,
-    shadow/bounce rays spawned with si.spawn_ray into the incoming side (30 % grazing,
-    1e-3 .. 3e-2 above the tangent plane) must not hit the surface again within 0.05
-    cells, and the spawned origin must lie on the incoming side. The hit carries no
-    error bound (3.9.1's SurfaceInteraction has no field for one); Mitsuba's offset
-    (1 + max|p|) * 8.9e-5 world units is 350x (scale 1) / 480x (scale 1000) the
-    measured hit error along the normal for a camera 60 cells away."""
+    shadow/bounce rays spawned with bridge.spawn_ray (what the integrators use) into
+    the incoming side (30 % grazing, 1e-3 .. 3e-2 above the tangent plane) must not
+    hit the surface again within 0.05 cells, and the spawned origin must lie on the
+    incoming side. The origin is offset by twice the hit's error bound
+    (IsoSurface.hit_error; at least the method's spawn_floor); the bound itself must
+    hold where it is more than first order. Mitsuba's own si.spawn_ray gives 3-4 %
+    self-hits with linear and ~1 % with midpoint here (docs/robustness.md)."""
     mi, dr, shape = mods
-    s = R.self_intersection(R.sphere_field(), scale, camera, n=1000)
-    print(f"scale {scale:g}, camera {camera:g}: {describe(s)}")
+    s = R.self_intersection(R.sphere_field(), scale, camera, n=1000, method=method)
+    print(f"{method}, scale {scale:g}, camera {camera:g}: {describe(s)}")
     assert s["n"] == 1000
     assert s["self_hits"] == 0, f"self-hits in cases {s['failed'][:10].tolist()}"
     assert s["wrong_side"] == 0
-    assert s["min_ratio"] > 10
+    if method in ("marmitt", "linear", "neubauer"):
+        assert s["bound_violations"] == 0
+    assert s["max_error_over_bound"] < 2          # the spawn offset's factor
+    if method == "marmitt":
+        # Tight: ~1.4e-5 cells, where Mitsuba's offset is 9e-4 .. 0.09 cells
+        assert s["min_ratio"] > 2 and s["min_offset_cells"] < 1e-4
+
+
+def test21b_thin_occluder_above_the_surface(mods):
+    """A grid at world scale 1e-3 (cells of 1e-3 units) and a native occluder 0.01
+    cells above the surface: a shadow ray spawned with the hit's error bound sees it,
+    Mitsuba's (1 + max|p|) * 8.9e-5 offset (0.09 cells) starts beyond it."""
+    mi, dr, shape = mods
+    from isomitsuba.integrators import bridge
+    h = 1e-3
+    field = R.sphere_field()
+    centre = 0.5 * (np.array(field.shape[::-1]) - 1.0)
+    iso = R.make_iso(R.f32(field), 0.0, "marmitt", to_world=mi.ScalarTransform4f().scale(h))
+    o = (centre + [0.0, 0.0, 40.0]) * h
+    ray = mi.Ray3f(mi.Point3f(*o.tolist()), mi.Vector3f(0, 0, -1))
+    si = iso.compute_surface_interaction(ray, iso.ray_intersect_preliminary(ray))
+    assert bool(si.is_valid()[0])
+    p, n = np.array(si.p)[:, 0], np.array(si.n)[:, 0]
+    lid = mi.load_dict({"type": "scene", "lid": {
+        "type": "rectangle", "to_world": mi.ScalarTransform4f().translate((p + 0.01 * h * n).tolist())
+        .scale(2 * h)}})
+    ours = bridge.spawn_ray(si, si.n, [iso])
+    theirs = si.spawn_ray(si.n)
+    assert bool(lid.ray_test(ours)[0])
+    assert not bool(lid.ray_test(theirs)[0])
 
 
 def test22_determinism(mods):

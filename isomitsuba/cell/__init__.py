@@ -9,7 +9,9 @@ An intersection method is a small class with a shared interface (see
 - ``refine(k, lo, hi, margin) -> s`` runs once per ray, after the loop (``margin``: how
   far the loop's float32 bracket may be off, in the local parameter);
 - ``parameters``: its tunable parameters and their defaults; ``exact``: whether it
-  returns the first root of the interpolant.
+  returns the first root of the interpolant; ``spawn_floor``: the least offset (cells)
+  a ray spawned from its hits needs beyond the hit's error bound, not to find the
+  surface it leaves again (0 for methods that detect crossings by sign tests).
 
 Adding a method is one class and one line in ``METHODS``. :func:`intersect_cells` runs a
 method on a batch of single cells.

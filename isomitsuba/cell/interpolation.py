@@ -26,6 +26,7 @@ class _EndSignChange:
 
     exact = False
     parameters = {}
+    spawn_floor = 0.0      # sign tests: an origin on the right side is never re-hit
 
     def bracket(self, k, s0, s1, f0, f1):
         return _brackets(f0, f1), s0, s1

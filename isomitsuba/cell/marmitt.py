@@ -116,6 +116,7 @@ class Marmitt:
     name = "marmitt"
     parameters = {}           # name -> default; none for this method
     exact = True              # returns the first root of the cell's interpolant
+    spawn_floor = 0.0         # least spawn offset (cells) beyond the hit's error bound
 
     def bracket(self, k, s0, s1, f0, f1):
         return bracket(k, s0, s1, f0, f1)

@@ -26,6 +26,9 @@ class Schwarze:
     name = "schwarze"
     parameters = {"eps": 1e-5}   # the best of 1e-9 .. 1e-1 on BrainSmall camera rays
     exact = False
+    # Its roots move by ~1e-2 cells under rounding, so a ray spawned just off the
+    # surface can find a spurious root right at its origin (docs/robustness.md)
+    spawn_floor = 1e-2
 
     def bracket(self, k, s0, s1, f0, f1):
         # Solved on the interval mapped to [0, 1] (s = s0 + L u): eps then compares

@@ -89,7 +89,7 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         """Shadow test from ``si`` to the emitter sample ``ds``."""
         if not self.shadows:
             return active
-        shadow = si.spawn_ray_to(ds.p)
+        shadow = bridge.spawn_ray_to(si, ds.p, isos)
         return active & ~bridge.ray_test(scene, shadow, isos, active)
 
     def _phong(self, scene, sampler, si, bsdf, ray, isos, active):

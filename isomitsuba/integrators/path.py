@@ -96,7 +96,8 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False,
                                                            active_em)
             active_em &= ds.pdf != 0
-            blocked = bridge.ray_test(scene, si.spawn_ray_to(ds.p), isos, active_em)
+            blocked = bridge.ray_test(scene, bridge.spawn_ray_to(si, ds.p, isos), isos,
+                                      active_em)
             active_em &= ~blocked
             wo = si.to_local(ds.d)
             bsdf_val, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, active_em)
@@ -106,7 +107,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             # ---------------------- BSDF sampling ----------------------
             bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(),
                                           active_next)
-            ray = si.spawn_ray(si.to_world(bs.wo))
+            ray = bridge.spawn_ray(si, si.to_world(bs.wo), isos)
             beta *= bsdf_weight
             eta *= bs.eta
             prev_si = mi.Interaction3f(si)
