@@ -39,6 +39,7 @@ for p in (str(REPO), str(REPO / "scripts")):
 import numpy as np  # noqa: E402
 
 import isomitsuba  # noqa: E402
+import isomitsuba.hitreuse  # noqa: E402,F401  (registry ids)
 
 DOC = REPO / "docs" / "results-multisample.md"
 FIGURES = REPO / "docs" / "figures"
@@ -110,6 +111,7 @@ def errors(mi, scene, ref, ref_seen, small_ids, all_ids, spp) -> dict:
         sub_rays = pixels * (1 if mode == "single" else spp)
         out[mode] = {
             "image": img,
+            "seen": seen,
             "rmse": float(np.sqrt(np.mean((img - ref) ** 2))),
             "differ_pct": float(100 * np.mean(np.abs(srgb8(img) - ref8).max(axis=2)
                                               > DIFF_LEVELS)),
@@ -189,25 +191,41 @@ def table(header, rows):
     return bc.table(header, rows)
 
 
+def project(mi, sensor, point):
+    """Pixel (x, y) of a world point for a perspective ``sensor`` (Mitsuba's camera
+    looks down its +z; its +x is the image's left, +y the image's top)."""
+    params = mi.traverse(sensor)
+    to_world = np.array(params["to_world"].matrix)[..., 0]
+    q = np.linalg.inv(to_world) @ np.append(point, 1.0)
+    w, h = (int(v) for v in sensor.film().size())
+    tan = np.tan(np.radians(float(params["x_fov"][0])) / 2)
+    x = w / 2 - w / 2 * (q[0] / q[2]) / tan
+    y = h / 2 - w / 2 * (q[1] / q[2]) / tan
+    return x, y
+
+
 def crops(mi, results, path):
-    """The study's Fig. 19: where hit-reuse misses, 24x24 crops (x8) of the reference,
-    supersampling, hit-reuse and the fallback, around the largest hit-reuse errors."""
+    """The study's Fig. 19, 24x24-pixel crops (x8) of the reference, supersampling,
+    hit-reuse and the fallback: at a small object that hit-reuse loses (the study's miss
+    case), at the largest hit-reuse error and at the largest fallback error."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     n = max(results)
-    ref = results[n]["ref"]
-    err = results[n]["errors"]
-    diff = np.abs(err["hitreuse"]["image"] - ref).max(axis=2)
+    r = results[n]
+    ref, err = r["ref"], r["errors"]
     picks = []
-    masked = diff.copy()
-    for _ in range(3):
-        y, x = np.unravel_index(np.argmax(masked), masked.shape)
-        picks.append((y, x))
-        masked[max(0, y - 24):y + 24, max(0, x - 24):x + 24] = 0
-    fig, axes = plt.subplots(len(picks), 4, figsize=(8, 2.1 * len(picks)))
+    if r["lost_centres"]:
+        x, y = r["lost_centres"][0]
+        picks.append(("small object lost", int(round(y)), int(round(x))))
+    for mode, label in (("hitreuse", "largest hit-reuse error"),
+                        ("fallback", "largest fallback error")):
+        diff = np.abs(err[mode]["image"] - ref).max(axis=2)
+        y, x = np.unravel_index(np.argmax(diff), diff.shape)
+        picks.append((label, y, x))
+    fig, axes = plt.subplots(len(picks), 4, figsize=(8, 2.2 * len(picks)), squeeze=False)
     half = 12
-    for row, (y, x) in enumerate(picks):
+    for row, (label, y, x) in enumerate(picks):
         y0 = int(np.clip(y - half, 0, ref.shape[0] - 2 * half))
         x0 = int(np.clip(x - half, 0, ref.shape[1] - 2 * half))
         for col, (name, img) in enumerate((("reference", ref),
@@ -220,9 +238,8 @@ def crops(mi, results, path):
             ax.set_xticks([]), ax.set_yticks([])
             if row == 0:
                 ax.set_title(name, fontsize=9)
-        axes[row, 0].set_ylabel(f"({x0},{y0})", fontsize=8)
-    fig.suptitle(f"Miss cases, {n} objects: 24x24-pixel crops at the largest hit-reuse "
-                 f"errors", fontsize=9)
+        axes[row, 0].set_ylabel(f"{label}\n({x0},{y0})", fontsize=7)
+    fig.suptitle(f"Miss cases, {n} objects (24x24-pixel crops)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -300,7 +317,13 @@ def main(argv=None) -> int:
         ref, ref_seen, ref_s = reference(mi, scene, args.ref_spp)
         all_ids, small_ids = object_ids(mi, scene, n)
         errs = errors(mi, scene, ref, ref_seen, small_ids, all_ids, args.spp)
-        results[n] = {"times": times, "errors": errs, "ref": ref, "ref_s": ref_s}
+        # Where the small objects that hit-reuse loses are (for the crops)
+        lost = {int(isomitsuba.hitreuse.registry_id(sh)[0]): sh for sh in scene.shapes()}
+        lost_ids = (ref_seen & small_ids) - errs["hitreuse"]["seen"]
+        centres = [project(mi, scene.sensors()[0], np.array(lost[i].bbox().center()))
+                   for i in sorted(lost_ids)]
+        results[n] = {"times": times, "errors": errs, "ref": ref, "ref_s": ref_s,
+                      "lost_centres": centres}
         rows += mode_rows(times, errs, f"{n} objects")
         for r in mode_rows(times, errs, f"{n} objects"):
             print(" | ".join(map(str, r)), flush=True)

@@ -255,3 +255,63 @@ def test10_validation(mods):
         mi.load_dict({"type": "multisample", "mode": "adaptive"})
     with pytest.raises(Exception, match="radius"):
         mi.load_dict({"type": "multisample", "radius": 7})
+
+
+def test11_from_xml_and_the_command_line(mods, tmp_path):
+    """A Mitsuba XML scene with the ``multisample`` integrator and the ``subpixel``
+    sampler renders through ``isomitsuba render`` (Mitsuba's cube is a mesh of 12
+    large triangles: nearly every sub-ray finds its triangle among the candidates)."""
+    mi, dr = mods
+    import subprocess
+    import sys
+    xml = tmp_path / "cube.xml"
+    xml.write_text("""<scene version="3.0.0">
+  <default name="mode" value="hitreuse"/>
+  <integrator type="multisample"><string name="mode" value="$mode"/></integrator>
+  <sensor type="perspective"><float name="fov" value="40"/>
+    <transform name="to_world"><lookat origin="3,2,4" target="0,0,0" up="0,1,0"/></transform>
+    <sampler type="subpixel"><string name="pattern" value="jittered"/></sampler>
+    <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/>
+      <rfilter type="box"/><string name="pixel_format" value="rgb"/></film>
+  </sensor>
+  <emitter type="directional"><vector name="direction" x="-1" y="-2" z="-1.5"/></emitter>
+  <shape type="cube"/>
+</scene>""")
+    images = {}
+    for mode in ("supersample", "hitreuse"):
+        out = tmp_path / f"{mode}.exr"
+        proc = subprocess.run([sys.executable, "-m", "isomitsuba.cli", "render", str(xml),
+                               "-o", str(out), "-D", f"mode={mode}"],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        images[mode] = np.array(mi.Bitmap(str(out)))
+    ref, got = images["supersample"], images["hitreuse"]
+    covered = ref.max(axis=2) > 0
+    assert covered.sum() > 100
+    # The same jittered positions (same seed): equal but where a sub-ray lands in a
+    # triangle that no primary ray of the neighbourhood hit (near the cube's corners
+    # and face diagonals): measured 3 of ~300 pixels
+    differ = np.abs(got - ref).max(axis=2) > 1e-4
+    assert differ.sum() <= 0.03 * covered.sum()
+
+
+def test12_benchmark_script_smoke(mods):
+    """scripts/bench_multisample.py end to end at 32^2 on one object scene and the brain
+    (seconds), without writing docs; and its projection helper against a render."""
+    mi, dr = mods
+    import sys
+    from pathlib import Path
+    repo = Path(__file__).resolve().parent.parent
+    sys.path.insert(0, str(repo / "scripts"))
+    import bench_multisample as bm
+    from isomitsuba.objectscene import object_scene
+    assert bm.main(["--res", "32", "--objects", "7", "--runs", "1", "--ref-spp", "16",
+                    "--no-doc"]) == 0
+    # The centre object (a sphere at the origin) projects to the image centre, and a
+    # point 1 unit to the +x side lands right of it at the focal length's pixel scale
+    scene = mi.load_dict(object_scene(1, 64, 64))
+    x, y = bm.project(mi, scene.sensors()[0], np.array([0.0, 0.0, 0.0]))
+    assert abs(x - 32) < 1e-6 and abs(y - 32) < 1e-6
+    x, y = bm.project(mi, scene.sensors()[0], np.array([1.0, 0.5, 0.0]))
+    assert x > 32 and y < 32
+    assert x - 32 == pytest.approx(32 / (12 * np.tan(np.radians(20))), rel=1e-6)

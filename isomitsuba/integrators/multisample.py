@@ -32,11 +32,10 @@
        local illumination).
 
 Sub-pixel positions come from the sensor's sampler, normally ``subpixel`` (``regular``
-or ``jittered``, n x n); the pixel value is the mean of its samples (the study's box
-average), whatever the film's filter. Each primary ray of ``hitreuse`` / ``fallback``
-goes through the scene once per pixel and is not itself shaded. The render returns
-the image as a ``TensorXf`` of shape (height, width, 3); the film is not used
-otherwise.
+or ``jittered``, n x n); samples go into the film through its reconstruction filter,
+as with Mitsuba's own integrators (with a ``box`` filter the pixel is the mean of its
+samples, the study's average). Each primary ray of ``hitreuse`` / ``fallback`` goes
+through the scene once per pixel and is not itself shaded.
 
 In XML::
 
@@ -110,7 +109,11 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             table = self._triangles(scene)
             primary = self._primary(scene, sensor, film, isos, table)
 
-        total = dr.zeros(mi.Color3f, width * height)
+        # Samples go into the film through its reconstruction filter, as in Mitsuba's
+        # SamplingIntegrator (a box filter gives the study's plain average)
+        film.prepare(self.aov_names())
+        block = film.create_block()
+        block.set_offset(film.crop_offset())
         for first in range(0, spp, self.pass_samples):
             count = min(self.pass_samples, spp - first)
             if isinstance(sampler, SubpixelSampler):
@@ -119,7 +122,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             pixel = dr.arange(mi.UInt32, width * height * count) // count
             offset = (mi.Point2f(0.5) if self.mode == "single"
                       else mi.Point2f(sampler.next_2d()))
-            ray = self._camera_ray(sensor, film, pixel, offset)
+            ray, position = self._camera_ray(sensor, film, pixel, offset)
             if reuse:
                 si = self._reuse(scene, ray, pixel, width, height, isos, table, primary)
             else:
@@ -127,26 +130,24 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             color = mi.Color3f(self.shader.shade(scene, sampler, ray, si, isos))
             if seen is not None:
                 dr.scatter(seen, True, hitreuse.registry_id(si.shape), si.is_valid())
-            # One kernel for the colour: block_sum reduces each channel on its own and
-            # would otherwise trace the whole pass three times
-            dr.eval(color)
-            total += dr.block_sum(color, count) if count > 1 else color
-            dr.eval(total)
+            block.put(position, ray.wavelengths, color, dr.select(si.is_valid(), 1.0, 0.0))
+            dr.eval(block.tensor())
+        film.put_block(block)
         if seen is not None:
             import numpy as np
             self.stats["seen"] = set(np.flatnonzero(np.array(seen)).tolist())
-        image = total / spp
-        return mi.TensorXf(dr.ravel(image), shape=(height, width, 3))
+        return film.develop() if develop else mi.TensorXf()
 
     def _camera_ray(self, sensor, film, pixel, offset):
         """World rays through ``pixel`` (flat index into the crop) + ``offset`` (pixel
-        units), as Mitsuba's ``SamplingIntegrator`` samples the film."""
+        units), as Mitsuba's ``SamplingIntegrator`` samples the film; and the film
+        positions (pixels)."""
         width = film.crop_size()[0]
         xy = mi.Point2f(mi.Float(pixel % width), mi.Float(pixel // width)) + offset
         xy += mi.Point2f(film.crop_offset())
         ray, _ = sensor.sample_ray(mi.Float(sensor.shutter_open()), mi.Float(0.5),
                                    xy / mi.Point2f(film.size()), mi.Point2f(0.5))
-        return mi.Ray3f(ray)
+        return mi.Ray3f(ray), xy
 
     # ------------------------------------------------------------ candidates
     def _triangles(self, scene):
@@ -163,7 +164,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         (node index), ``MISS`` where none."""
         width, height = (int(v) for v in film.crop_size())
         pixel = dr.arange(mi.UInt32, width * height)
-        ray = self._camera_ray(sensor, film, pixel, mi.Point2f(0.5))
+        ray, _ = self._camera_ray(sensor, film, pixel, mi.Point2f(0.5))
         si = bridge.ray_intersect(scene, ray, isos)
         triangles = table.index_of(si)
         reg = hitreuse.registry_id(si.shape)
