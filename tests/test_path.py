@@ -265,7 +265,9 @@ def render_pair(mi, native_shapes, iso_shapes, spp=64):
 @pytest.mark.parametrize("bsdf", [
     {"type": "dielectric"}, {"type": "roughdielectric", "alpha": 0.2},
     {"type": "thindielectric"}, {"type": "conductor"},
-    {"type": "roughconductor", "alpha": 0.2}], ids=lambda b: b["type"])
+    {"type": "roughconductor", "alpha": 0.2}, {"type": "plastic"},
+    {"type": "roughplastic", "alpha": 0.2},
+    {"type": "twosided", "bsdf": {"type": "conductor"}}], ids=lambda b: b["type"])
 def test08_dielectric_and_conductor_iso_sphere_like_native(mods, bsdf):
     """An iso sphere (48^3 nodes) of glass or metal renders like the native sphere: same
     mean, and a same-seed difference far below the noise between two seeds, on average
@@ -283,6 +285,39 @@ def test08_dielectric_and_conductor_iso_sphere_like_native(mods, bsdf):
     assert np.allclose(a.mean(axis=(0, 1)), b.mean(axis=(0, 1)), rtol=0.01)
     assert diff.mean() < 0.25 * noise.mean(), (diff.mean(), noise.mean())
     assert np.percentile(diff, 90) < 0.15 * np.percentile(noise, 90)
+
+
+def test08b_open_surface_back_side_and_twosided(mods):
+    """An open iso-surface (a plane field cut by the grid box: a square) seen from its
+    back, i.e. its higher-value side: one-sided ``diffuse`` is black there, as on
+    Mitsuba's native ``rectangle``; ``twosided`` lights it like the rectangle."""
+    mi, dr = mods
+    n = 9
+    g = np.linspace(-1, 1, n, dtype=np.float32)
+    z = np.broadcast_to(g[:, None, None], (n, n, n))
+    # f = -z: lower values above the plane z = 0, so its normal faces +z, as the
+    # rectangle's; camera and light look at it from below
+    place = mi.ScalarTransform4f().translate(-1).scale(2 / (n - 1))
+    means = {}
+    for name, bsdf in (("diffuse", {"type": "diffuse"}),
+                       ("twosided", {"type": "twosided", "bsdf": {"type": "diffuse"}})):
+        for kind, shape in (("iso", {"type": "isosurface", "data": mi.TensorXf(-z),
+                                     "iso": 0.0, "to_world": place, "bsdf": bsdf}),
+                            ("native", {"type": "rectangle", "bsdf": bsdf})):
+            scene = mi.load_dict({
+                "type": "scene", "integrator": {"type": "isopath", "max_depth": 3},
+                "sensor": {"type": "perspective", "fov": 30,
+                           "to_world": mi.ScalarTransform4f().look_at(
+                               origin=[0.3, 0.2, -4], target=[0, 0, 0], up=[0, 1, 0]),
+                           "film": {"type": "hdrfilm", "width": 32, "height": 32},
+                           "sampler": {"type": "independent", "sample_count": 16}},
+                "light": {"type": "point", "position": [0.5, 0.5, -3],
+                          "intensity": {"type": "rgb", "value": 20}},
+                "square": shape})
+            means[name, kind] = float(np.array(mi.render(scene)).mean())
+    assert means["diffuse", "iso"] == means["diffuse", "native"] == 0.0
+    assert means["twosided", "native"] > 0.05
+    assert means["twosided", "iso"] == pytest.approx(means["twosided", "native"], rel=0.01)
 
 
 def test09_glass_skin_around_opaque_core(mods):
