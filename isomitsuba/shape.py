@@ -265,7 +265,10 @@ class IsoSurface:
         self._grid_to_world = mi.Transform4f(
             np.array(self._grid_to_world_s.matrix, dtype=np.float32))
         self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
-        dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64)
+        self._to_grid32 = mi.Transform4f(np.array(self._grid_to_world_s.inverse().matrix,
+                                                  dtype=np.float32))
+        dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64,
+                       self._to_grid32)
 
         # The largest world length of a unit grid step (spectral norm), for hit_error
         self._stretch = float(np.linalg.norm(
@@ -513,8 +516,10 @@ class IsoSurface:
         nx, ny, _ = self.volume.shape_xyz
         idx = si.prim_index
         cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
-        p_grid = self._to_grid @ mi.Point3d(si.p)
-        u = dr.clip(mi.Vector3f(p_grid - mi.Vector3d(cell)), 0, 1)
+        # float32 suffices: its rounding moves u by ~2^-24 |p_grid|, which the
+        # coordinate term below covers
+        p_grid = self._to_grid32 @ si.p
+        u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
         c = self._grid.corners(cell, self._iso, active)
         x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
         y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]

@@ -69,34 +69,43 @@ def ray_test(scene, ray, isos, active=True):
     return hit
 
 
-def _offset_origin(si, d, isos):
-    """``si.p`` moved off the surface towards ``d``: by Mitsuba's offset on native
-    shapes, by the hit's own error bound (:meth:`IsoSurface.hit_error`) on iso-surfaces
-    (Mitsuba's ``(1 + max|p|) * 8.9e-5`` is 0.09 cells for a grid at world scale 1e-3,
-    so shadow rays would skip thinner occluders)."""
-    side = dr.select(dr.dot(si.n, d) >= 0, 1.0, -1.0)
+def spawn_offset(si, isos):
+    """How far rays spawned from ``si`` start off the surface (world units, along the
+    normal): Mitsuba's ``(1 + max|p|) * RayEpsilon`` on native shapes; on iso-surfaces
+    twice the hit's error bound (:meth:`IsoSurface.hit_error`; it is first order, and
+    ``midpoint`` hits exceed it by up to 12 %), at least the method's ``spawn_floor``.
+    Mitsuba's offset would be 0.09 cells for a grid at world scale 1e-3, so shadow
+    rays would skip thinner occluders. Compute it once per vertex and pass it to
+    :func:`spawn_ray` / :func:`spawn_ray_to` (it costs the cell's 8 corner gathers)."""
     mag = (1 + dr.max(dr.abs(si.p))) * RAY_EPSILON
-    reg = dr.reinterpret_array(mi.UInt32, si.shape) if dr.is_jit_v(mi.Float) else None
+    if not dr.is_jit_v(mi.Float):
+        return mag
+    reg = dr.reinterpret_array(mi.UInt32, si.shape)
     for iso in isos:
         mine = si.is_valid() & (reg == dr.reinterpret_array(mi.UInt32, iso._shape_ptr))
-        # Twice the bound: it is first order (midpoint hits, 0.6 cells off, exceed it
-        # by up to 12 %); and at least the method's floor
         mag = dr.select(mine, dr.maximum(2 * iso.hit_error(si, mine), iso.spawn_floor), mag)
+    return mag
+
+
+def _origin(si, d, mag):
+    side = dr.select(dr.dot(si.n, d) >= 0, 1.0, -1.0)
     return dr.fma(side * mag, mi.Vector3f(si.n), si.p)
 
 
-def spawn_ray(si, d, isos):
-    """``si.spawn_ray(d)``, with the origin offset by the hit's error bound on
-    iso-surfaces (see :func:`_offset_origin`)."""
+def spawn_ray(si, d, isos, offset=None):
+    """``si.spawn_ray(d)``, with the origin moved off iso-surfaces by
+    :func:`spawn_offset` (or the precomputed ``offset``)."""
     if not isos or not dr.is_jit_v(mi.Float):
         return si.spawn_ray(d)
-    return mi.Ray3f(_offset_origin(si, d, isos), d, si.time, si.wavelengths)
+    mag = spawn_offset(si, isos) if offset is None else offset
+    return mi.Ray3f(_origin(si, d, mag), d, si.time, si.wavelengths)
 
 
-def spawn_ray_to(si, p, isos):
-    """``si.spawn_ray_to(p)`` (a segment ending short of ``p``), with the origin offset
-    by the hit's error bound on iso-surfaces."""
+def spawn_ray_to(si, p, isos, offset=None):
+    """``si.spawn_ray_to(p)`` (a segment ending short of ``p``), with the origin moved
+    off iso-surfaces by :func:`spawn_offset` (or the precomputed ``offset``)."""
     if not isos or not dr.is_jit_v(mi.Float):
         return si.spawn_ray_to(p)
-    o = _offset_origin(si, p - si.p, isos)
+    mag = spawn_offset(si, isos) if offset is None else offset
+    o = _origin(si, p - si.p, mag)
     return mi.Ray3f(o, p - o, 1 - SHADOW_EPSILON, si.time, si.wavelengths)

@@ -85,11 +85,11 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
             result += self._bsdf(scene, sampler, si, bsdf, isos, valid)
         return result
 
-    def _visible(self, scene, si, ds, isos, active):
+    def _visible(self, scene, si, ds, isos, active, offset):
         """Shadow test from ``si`` to the emitter sample ``ds``."""
         if not self.shadows:
             return active
-        shadow = bridge.spawn_ray_to(si, ds.p, isos)
+        shadow = bridge.spawn_ray_to(si, ds.p, isos, offset)
         return active & ~bridge.ray_test(scene, shadow, isos, active)
 
     def _phong(self, scene, sampler, si, bsdf, ray, isos, active):
@@ -98,9 +98,10 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         view = -ray.d
         n = dr.select(dr.dot(si.n, view) < 0, -si.n, si.n)     # two-sided
         result = self.ambient * base
+        offset = bridge.spawn_offset(si, isos) if self.shadows else None
         for emitter in scene.emitters():
             ds, light = emitter.sample_direction(si, sampler.next_2d(active), active)
-            lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0))
+            lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0), offset)
             cos_l = dr.dot(n, ds.d)
             lit &= cos_l > 0
             refl = 2 * cos_l * n - ds.d
@@ -113,7 +114,7 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         ctx = mi.BSDFContext()
         ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), False,
                                                        active)
-        lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0))
+        lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0), None)
         value = bsdf.eval(ctx, si, si.to_local(ds.d), lit)
         return dr.select(lit, value * em_weight, 0)
 

@@ -96,8 +96,9 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False,
                                                            active_em)
             active_em &= ds.pdf != 0
-            blocked = bridge.ray_test(scene, bridge.spawn_ray_to(si, ds.p, isos), isos,
-                                      active_em)
+            offset = bridge.spawn_offset(si, isos)       # once for both spawned rays
+            blocked = bridge.ray_test(scene, bridge.spawn_ray_to(si, ds.p, isos, offset),
+                                      isos, active_em)
             active_em &= ~blocked
             wo = si.to_local(ds.d)
             bsdf_val, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, active_em)
@@ -107,7 +108,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             # ---------------------- BSDF sampling ----------------------
             bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(),
                                           active_next)
-            ray = bridge.spawn_ray(si, si.to_world(bs.wo), isos)
+            ray = bridge.spawn_ray(si, si.to_world(bs.wo), isos, offset)
             beta *= bsdf_weight
             eta *= bs.eta
             prev_si = mi.Interaction3f(si)
