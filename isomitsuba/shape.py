@@ -119,7 +119,7 @@ from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradien
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
 from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather
-from .traversal.macrocell import brick_minmax, empty_distance
+from .traversal.macrocell import brick_minmax, empty_distance, occupied_box
 from .traversal.march import first_segment, place_hit
 from .volume import Volume, read_volume
 
@@ -134,6 +134,9 @@ PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traver
 
 
 DEFAULT_BRICK = 2
+# Brick size of the box that rays are clipped to per iso-value (all traversals alike, so
+# that they enter the grid at the same point and stay bit-identical)
+OCCUPIED_BRICK = 2
 
 
 def _parse_brick(value) -> int:
@@ -286,10 +289,15 @@ class IsoSurface:
         """Upload exactly the data the chosen methods read."""
         v = self.volume.data
         grid = GridBuffers(values=_buffer(v), shape_xyz=self.volume.shape_xyz)
+        # Min-max bricks of OCCUPIED_BRICK^3 cells on the CPU, for every traversal: each
+        # iso-value clips the rays to the box of the bricks that may hold it
+        self._occ_min, self._occ_max = brick_minmax(v, OCCUPIED_BRICK)
         if self.brick:
             # The min-max bricks stay on the CPU: the kernel reads only the distances
             # derived from them per iso-value (set_iso)
-            self._brick_min, self._brick_max = brick_minmax(v, self.brick)
+            self._brick_min, self._brick_max = (
+                (self._occ_min, self._occ_max) if self.brick == OCCUPIED_BRICK
+                else brick_minmax(v, self.brick))
             grid.brick, grid.bricks_xyz = self.brick, self._brick_min.shape[::-1]
         levels = []
         for size in self.pyramid:
@@ -311,10 +319,17 @@ class IsoSurface:
 
         The value is an opaque kernel input, so no kernel is recompiled. Only the
         per-brick empty-space distances are rebuilt (milliseconds: numpy on the
-        iso-independent min-max bricks, one byte per brick uploaded).
+        iso-independent min-max bricks, one byte per brick uploaded), and the box of
+        the bricks that may hold the surface, to which rays are clipped.
         """
         self._iso_value = self.volume.check_iso(iso)
         self._iso = dr.opaque(mi.Float, self._iso_value)
+        lo, hi = occupied_box(self._occ_min, self._occ_max, self._iso_value,
+                              OCCUPIED_BRICK, self.volume.shape_xyz)
+        if dr.is_jit_v(mi.Float):
+            self._occupied = (dr.opaque(mi.Vector3d, lo), dr.opaque(mi.Vector3d, hi))
+        else:
+            self._occupied = (mi.Vector3d(lo), mi.Vector3d(hi))
         if self.brick:
             dist = empty_distance(self._brick_min, self._brick_max, self._iso_value).ravel()
             self._grid.distance = (dr.copy(mi.UInt8(dist)) if dr.is_jit_v(mi.Float)
@@ -364,7 +379,7 @@ class IsoSurface:
 
     def _trace(self, ray, active, box=None):
         """(preliminary intersection, traversal steps) of ``ray``; ``box`` (grid-space
-        corners, per lane) limits the search to a part of the grid."""
+        corners, per lane) limits the search further to a part of the grid."""
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -375,10 +390,11 @@ class IsoSurface:
         active &= (d_len > 0) & dr.isfinite(d_len) & dr.all(dr.isfinite(o64))
         d64 = d64 * dr.rcp(d_len)
 
-        # ---- Clip the ray to the grid box [0, n-1]^3 (float64, once per ray)
-        lo, hi = mi.Vector3d(0), mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
+        # ---- Clip the ray to the box of the bricks that may hold the surface (float64,
+        # once per ray): what lies outside it needs no traversal
+        lo, hi = self._occupied
         if box is not None:
-            lo, hi = box
+            lo, hi = dr.maximum(box[0], lo), dr.minimum(box[1], hi)
         inv_d = dr.rcp(d64)
         t0, t1 = (lo - o64) * inv_d, (hi - o64) * inv_d
         inside = (o64 >= lo) & (o64 <= hi)

@@ -8,7 +8,8 @@ skip surface, so the test demands equality (below the cap)."""
 import numpy as np
 import pytest
 
-from isomitsuba.traversal.macrocell import MAX_DISTANCE, brick_minmax, empty_distance
+from isomitsuba.traversal.macrocell import (MAX_DISTANCE, brick_minmax, empty_distance,
+                                            occupied_box)
 
 
 @pytest.mark.parametrize("shape,brick", [((5, 7, 9), 2), ((9, 9, 8), 4), ((3, 17, 6), 8)])
@@ -62,3 +63,26 @@ def test04_distance_capped():
     dist = empty_distance(mins, mins + 1, 0.5, cap=10)
     assert dist[0, 0, :12].tolist() == list(range(10)) + [10, 10]
     assert dist.max() == 10
+
+
+@pytest.mark.parametrize("brick", [2, 4])
+def test05_occupied_box_brute_force(brick):
+    """The box of the bricks that may hold the iso-value contains every cell whose
+    corners straddle it, and is the tightest such box of whole bricks."""
+    rng = np.random.default_rng(5)
+    shape = (12, 15, 10)                                  # (Z, Y, X) nodes
+    v = rng.uniform(0, 1, shape).astype(np.float32)
+    v[3:7, 2:9, 4:8] += 5                                 # the only part above 5
+    mins, maxs = brick_minmax(v, brick)
+    lo, hi = occupied_box(mins, maxs, 5.2, brick, shape[::-1])
+    # Cells with a corner above and a corner below 5.2 (x, y, z)
+    cells = np.argwhere([[[(v[k:k + 2, j:j + 2, i:i + 2].min() <= 5.2 <=
+                            v[k:k + 2, j:j + 2, i:i + 2].max())
+                           for i in range(shape[2] - 1)] for j in range(shape[1] - 1)]
+                         for k in range(shape[0] - 1)])[:, ::-1]
+    assert (cells.min(0) >= lo).all() and (cells.max(0) + 1 <= hi).all()
+    occ = np.argwhere((mins <= 5.2) & (maxs >= 5.2))[:, ::-1]
+    assert lo == (occ.min(0) * brick).tolist()
+    assert hi == np.minimum((occ.max(0) + 1) * brick, np.array(shape[::-1]) - 1).tolist()
+    # An iso-value nothing reaches: an empty box
+    assert occupied_box(mins, maxs, 99.0, brick, shape[::-1])[1] == [-1.0] * 3

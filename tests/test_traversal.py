@@ -96,3 +96,39 @@ def test04_validation(setup, kw, pattern):
     trace, *_ = setup
     with pytest.raises(ParameterError, match=pattern):
         trace(**kw)
+
+
+def test05_rays_start_in_the_empty_part_of_the_grid():
+    """Rays are clipped to the box of the bricks that may hold the surface: a ball in
+    one corner of a larger grid, rays starting inside the grid's empty part (outside
+    that box) and pointing in all directions, every traversal against the float64
+    reference, and fewer loop steps than the whole grid would take."""
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import mitsuba as mi
+    from isomitsuba.reference import first_hit
+    from isomitsuba.shape import IsoSurface
+    n = 40
+    z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float64),) * 3, indexing="ij")
+    field = (6 - np.sqrt((x - 8) ** 2 + (y - 9) ** 2 + (z - 7) ** 2)).astype(np.float32)
+    rng = np.random.default_rng(8)
+    o = rng.uniform(20, 38, (3000, 3))
+    aim = np.array([8.0, 9.0, 7.0]) + rng.uniform(-8, 8, (3000, 3))
+    d = np.where(rng.uniform(size=(3000, 1)) < 0.8, aim - o, rng.normal(size=(3000, 3)))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = o.astype(np.float32), d.astype(np.float32)
+    ref = first_hit(field.astype(np.float64), 0.0, o.astype(np.float64),
+                    d.astype(np.float64))
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    for traversal in ("dda", "macrocell", "octree", "march"):
+        iso = IsoSurface({"data": field, "iso": 0.0, "traversal": traversal,
+                          **({"step": 0.1} if traversal == "march" else {})})
+        t = np.array(iso.ray_intersect_preliminary(ray).t, np.float64)
+        assert np.isfinite(ref).sum() > 1000
+        assert np.array_equal(np.isfinite(t), np.isfinite(ref)), traversal
+        hit = np.isfinite(ref)
+        assert np.abs(t[hit] - ref[hit]).max() < 1e-3, traversal
+    # dda visits every cell: clipped to the ball's box it takes far fewer steps than
+    # the distance to the far side of the grid
+    steps = np.array(IsoSurface({"data": field, "iso": 0.0, "traversal": "dda"})
+                     .traversal_steps(ray))
+    assert steps[~np.isfinite(ref)].mean() < 20

@@ -42,6 +42,23 @@ def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray
     return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
 
 
+def occupied_box(mins: np.ndarray, maxs: np.ndarray, iso: float, brick: int,
+                 shape_xyz) -> tuple[list, list]:
+    """Grid-space corners ``(lo, hi)`` (X, Y, Z) of the bounding box of the bricks
+    whose ``[min, max]`` contains ``iso``: every crossing of the surface lies inside it,
+    so rays can be clipped to it instead of to the whole grid."""
+    reach = (mins <= iso) & (maxs >= iso)            # (Mz, My, Mx)
+    lo, hi = [], []
+    for axis, n in zip((2, 1, 0), shape_xyz):       # X, Y, Z
+        other = tuple(a for a in range(3) if a != axis)
+        hit = np.flatnonzero(reach.any(axis=other))
+        if len(hit) == 0:                            # no surface: an empty box
+            return [0.0] * 3, [-1.0] * 3
+        lo.append(float(hit[0] * brick))
+        hi.append(float(min((hit[-1] + 1) * brick, n - 1)))
+    return lo, hi
+
+
 # Distances are capped (a smaller distance only means a shorter, still safe, leap); this
 # bounds the rebuild time on an iso-value change and fits a byte.
 MAX_DISTANCE = 32
