@@ -1160,7 +1160,8 @@ def write_report(out_path: Path, folder: Path, results: dict, figs: dict, args, 
         f"{args.rank_by} (`--rank-by`): on a shared machine other jobs only ever add time, "
         f"so the minimum is the stabler estimate of a configuration's own cost.")
     say(f"- **steps/ray**: `IsoSurface.traversal_steps` on the pixel-centre rays, mean over "
-        f"the rays that enter the grid: loop iterations = cells tested + empty-space leaps "
+        f"the rays that enter the occupied box (at least one step): loop iterations = "
+        f"cells tested + empty-space leaps "
         f"(macrocell, octree, nested) or field samples (march). **lanes**: the SIMD lane "
         f"utilisation these steps predict, sum(steps) / ({width} x sum of the per-packet "
         f"maximum) over packets of {width} consecutive pixels in row-major order (the "
