@@ -249,6 +249,18 @@ def test09_iso_surface_hit_reuse(mods):
     assert stats["fallback_rays"] > 0
 
 
+def test09b_passes_cover_every_stratum(mods):
+    """A render split into passes of whole strata (pass_samples) takes the same 4x4
+    sub-pixel positions as one pass: with the regular pattern and a deterministic
+    shading the images agree to float rounding."""
+    mi, dr = mods
+    scene = lit(mi, res=24, spp=16, ball=sphere_mesh(mi, 1.0, [0.2, 0.1, 0.0]))
+    one, _ = render(mi, scene, "supersample", pass_samples=16)
+    split, _ = render(mi, scene, "supersample", pass_samples=3)     # 3+3+3+3+3+1
+    assert one.max() > 0.1 and (one.max(axis=2) == 0).any()
+    assert np.allclose(split, one, atol=1e-6)
+
+
 def test10_validation(mods):
     mi, dr = mods
     with pytest.raises(Exception, match="single, supersample, hitreuse, fallback"):
