@@ -81,3 +81,19 @@ def test01_scalar_matches_reference_and_llvm():
     # The native sphere (front at y = 7) occludes the head in both variants
     assert scalar["sphere_t"] == pytest.approx(107.0, abs=1e-4)
     assert llvm["sphere_t"] == pytest.approx(107.0, abs=1e-4)
+
+
+def test02_multisample_and_subpixel_refuse_scalar_variants():
+    """The wavefront-only plugins say so in scalar variants instead of failing later."""
+    code = (
+        "import isomitsuba; isomitsuba.set_variant('scalar_rgb')\n"
+        "import mitsuba as mi\n"
+        "for t in ('multisample', 'subpixel'):\n"
+        "    try:\n"
+        "        mi.load_dict({'type': t}); print(t, 'loaded')\n"
+        "    except Exception as e:\n"
+        "        print(t, 'refused:', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=REPO).stdout
+    for t in ("multisample", "subpixel"):
+        assert f"{t} refused:" in out and "needs an llvm_* or cuda_* variant" in out, out

@@ -67,6 +67,9 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
     """Single-ray, supersampled and hit-reuse rendering (see module doc)."""
 
     def __init__(self, props):
+        if not dr.is_jit_v(mi.Float):
+            raise ParameterError(f"multisample renders whole wavefronts: it needs an "
+                                 f"llvm_* or cuda_* variant, not {mi.variant()}")
         super().__init__(props)
         self.mode = check_choice("mode", str(props.get("mode", "hitreuse")), MODES)
         self.radius = int(props.get("radius", 1))

@@ -51,6 +51,9 @@ class SubpixelSampler(mi.Sampler):
     """Regular or jittered n x n sub-pixel positions (see module doc)."""
 
     def __init__(self, props):
+        if not dr.is_jit_v(mi.Float):
+            raise ParameterError(f"subpixel seeds one stream per lane of a wavefront: it "
+                                 f"needs an llvm_* or cuda_* variant, not {mi.variant()}")
         super().__init__(props)
         self.pattern = check_choice("pattern", str(props.get("pattern", "regular")),
                                     PATTERNS)
