@@ -80,11 +80,11 @@ def refine(k, lo, hi, margin=0.0, iterations: int = 12):
     piece: from the midpoint, Newton overshoots there every time and bisection gains one
     bit per step (one BrainSmall camera ray stopped 8.4e-3 cells early that way); from
     the secant point it converges at once. Plain regula falsi stalls on one-sided
-    convergence. ``iterations`` is unrolled into the kernel (a small fixed count). 8
-    reach float32 accuracy on every BrainSmall camera ray, but a root next to a
-    derivative root (a close root pair: the flat end of its piece, where Newton keeps
-    leaving the bracket) needed 12: with 8, 37 % of such cells stopped ~1e-3 short
-    (tests/test_stability.py). 12 cost ~3 % of the frame.
+    convergence. At most ``iterations`` steps, in a loop that each lane leaves once it
+    has converged (:func:`_newton`). 8 reach float32 accuracy on every BrainSmall camera
+    ray, but a root next to a derivative root (a close root pair: the flat end of its
+    piece, where Newton keeps leaving the bracket) needed 12: with 8, 37 % of such cells
+    stopped ~1e-3 short (tests/test_stability.py).
     """
     exact_lo, exact_hi = eval_cubic(k, lo) == 0, eval_cubic(k, hi) == 0
     lo0, hi0 = lo, hi
@@ -94,20 +94,37 @@ def refine(k, lo, hi, margin=0.0, iterations: int = 12):
     # slightly past its end still orients correctly
     rising = f_hi >= f_lo
 
-    def inside(v):
-        return (v >= lo) & (v <= hi)
-
     x = dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
     x = dr.select(dr.isfinite(x), dr.clip(x, lo, hi), 0.5 * (lo + hi))
-    for _ in range(iterations):
+    x = _newton(k, x, lo, hi, rising, iterations)
+    return dr.select(exact_lo, lo0, dr.select(exact_hi, hi0, x))
+
+
+# A Newton step this small (in the cell's local parameter, which spans at most sqrt 3)
+# is below float32 resolution there: the lane has converged
+CONVERGED = 2.0 ** -23
+
+
+@dr.syntax
+def _newton(k, x, lo, hi, rising, iterations):
+    """Safeguarded Newton from ``x`` in the inclusive bracket ``[lo, hi]``: a symbolic
+    loop of at most ``iterations`` steps that each lane leaves once its step falls
+    below :data:`CONVERGED` (or it sits on an exact root); SIMD packets stop when
+    their last lane converges, which is 3-5 steps on most rays."""
+    n = dr.zeros(dr.uint32_array_t(type(x)), dr.width(x)) if dr.is_jit_v(x) else 0
+    going = x == x                        # every lane (x is finite: clipped above)
+    while dr.hint(going, max_iterations=iterations, label="marmitt_refine"):
         fx = eval_cubic(k, x)
         below = (fx <= 0) == rising         # the root lies above x
         lo = dr.select(below, x, lo)
         hi = dr.select(below, hi, x)
         xn = x - fx * dr.rcp(eval_cubic_deriv(k, x))
-        xn = dr.select(inside(xn), xn, 0.5 * (lo + hi))
+        xn = dr.select((xn >= lo) & (xn <= hi), xn, 0.5 * (lo + hi))
+        step = dr.abs(xn - x)
         x = dr.select(fx == 0, x, xn)       # an exact root stays put
-    return dr.select(exact_lo, lo0, dr.select(exact_hi, hi0, x))
+        n += 1
+        going &= (fx != 0) & (step > CONVERGED) & (n < iterations)
+    return x
 
 
 class Marmitt:
