@@ -118,7 +118,7 @@ from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradien
                            virtual_voxel_gradient)
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, BrickLevel, GridBuffers, first_cell, gather
+from .traversal.dda import CORNERS, BrickLevel, GridBuffers, Hit, first_cell, gather
 from .traversal.macrocell import brick_minmax, empty_distance, occupied_box
 from .traversal.march import first_segment, place_hit
 from .volume import Volume, read_volume
@@ -413,7 +413,7 @@ class IsoSurface:
             s64 = t_near + mi.Float64(sigma)
         else:
             hit = first_cell(self._grid, o_e, d, s_end, self._iso, self._bracket, active)
-            sigma = self._refine_hit(hit, o_e64, d64, d)
+            sigma = self._refine_found(hit, o_e64, d64, d)
             s64 = t_near + (mi.Float64(hit.s_cell) + mi.Float64(sigma))
             found, cell, steps = hit.found, hit.cell, hit.steps
 
@@ -433,6 +433,18 @@ class IsoSurface:
         elif found and self._shape_ptr is not None:
             pi.shape = self._shape_ptr
         return pi, dr.select(active, steps, 0)
+
+    @dr.syntax
+    def _refine_found(self, hit, o_e64, d64, d):
+        """:meth:`_refine_hit` where the loop found a bracket, 0 elsewhere: a symbolic
+        `if`, so SIMD packets without a hit (background) skip the refinement."""
+        # Unpacked: the `if` passes plain arrays in, not the Hit dataclass
+        found, cell, s_cell, lo, hi, steps = (hit.found, hit.cell, hit.s_cell, hit.lo,
+                                              hit.hi, hit.steps)
+        sigma = mi.Float(0)
+        if found:
+            sigma = self._refine_hit(Hit(found, cell, s_cell, lo, hi, steps), o_e64, d64, d)
+        return sigma
 
     def _refine_hit(self, hit, o_e64, d64, d):
         """The hit in the loop's bracketed cell, in its local parameter.
@@ -491,14 +503,7 @@ class IsoSurface:
         cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
         u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
 
-        if self.normals == "grid":
-            g = self._corner_gradients(cell, active)
-            grad = interpolated_gradient(g, u)
-        elif self.normals == "smooth":
-            grad = virtual_voxel_gradient(lambda q: self._grid.sample(q, active),
-                                          mi.Vector3f(p_grid))
-        else:
-            grad = exact_gradient(self._grid.corners(cell, self._iso, active), u)
+        grad = self._gradient(cell, u, mi.Vector3f(p_grid), active)
         n = dr.normalize(self._grid_to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
         # A vanishing gradient (flat cell) has no direction: face the ray instead
         n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))
@@ -549,6 +554,23 @@ class IsoSurface:
         cells = dr.select(dr.isfinite(cells), cells, dr.sqrt(3))
         world = dr.max(dr.abs(si.p)) * 2.0 ** -23
         return dr.select(active, cells * self._stretch + world, 0)
+
+    @dr.syntax
+    def _gradient(self, cell, u, p_grid, active):
+        """Field gradient (grid units) at the hit by the chosen normal estimator, where
+        ``active`` (a symbolic `if`: packets without a hit skip the gathers)."""
+        grad = mi.Vector3f(0)
+        if active:
+            if dr.hint(self.normals == "grid", mode="scalar"):
+                grad = mi.Vector3f(interpolated_gradient(self._corner_gradients(cell, active),
+                                                         u))
+            elif dr.hint(self.normals == "smooth", mode="scalar"):
+                grad = mi.Vector3f(virtual_voxel_gradient(
+                    lambda q: self._grid.sample(q, active), p_grid))
+            else:
+                grad = mi.Vector3f(exact_gradient(self._grid.corners(cell, self._iso, active),
+                                                  u))
+        return grad
 
     def _corner_gradients(self, cell, active):
         nx, ny, _ = self.volume.shape_xyz

@@ -191,18 +191,22 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
         t_axis = dr.select(d == 0, dr.inf, (bound - o) * inv_d)
         s_next = dr.minimum(dr.min(t_axis), s_end)
 
-        # ---- Cell test: bracket the first root of the cell's cubic on [s, s_next]
+        # ---- Cell test: bracket the first root of the cell's cubic on [s, s_next].
+        # A symbolic `if`: the LLVM backend branches around it for SIMD packets in
+        # which no lane tests a cell (all leap), which is most packets in empty space
         test = active & occupied
-        c = grid.corners(idx, iso, test)
-        k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
-        s1 = dr.maximum(s_next - s, 0)
-        # Two cells evaluate their shared face point with different rounding; taking
-        # the entry value from the previous cell keeps the signs along the ray
-        # consistent, so a root on (or within rounding of) a face is never lost
-        f0 = dr.select(carried, f_in, eval_cubic(k, mi.Float(0)))
-        f1 = eval_cubic(k, s1)
-        hit, b_lo, b_hi = bracket(k, mi.Float(0), s1, f0, f1)
-        hit &= test
+        hit, b_lo, b_hi, f1 = mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
+        if test:
+            c = grid.corners(idx, iso, test)
+            k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
+            s1 = dr.maximum(s_next - s, 0)
+            # Two cells evaluate their shared face point with different rounding;
+            # taking the entry value from the previous cell keeps the signs along the
+            # ray consistent, so a root on (or within rounding of) a face is never lost
+            f0 = dr.select(carried, f_in, eval_cubic(k, mi.Float(0)))
+            f1 = eval_cubic(k, s1)
+            hit, b_lo, b_hi = bracket(k, mi.Float(0), s1, f0, f1)
+            hit &= test
         found |= hit
         lo = dr.select(hit, b_lo, lo)
         hi = dr.select(hit, b_hi, hi)
