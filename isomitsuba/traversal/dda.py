@@ -9,8 +9,9 @@ One symbolic Dr.Jit loop walks every ray through the grid. Each iteration looks 
   (its Chebyshev distance to the nearest brick that may hold the iso-value, see
   :mod:`.macrocell`): the ray leaps to where it leaves that cube.
 
-Both cases share one exit computation, so the loop body is a single straight-line path
-(no divergent branches for SIMD lanes).
+Both cases share one exit computation. The cell test sits in a symbolic ``if``: Dr.Jit's
+LLVM backend branches around it for SIMD packets in which no lane tests a cell, so
+packets that only leap do not pay for the corner gathers and the bracket.
 
 Grid space: node (i, j, k) at point (i, j, k); cell (i, j, k) spans [i, i+1] x ... .
 The loop works on the ray ``o + s d`` re-based at its entry into the grid (``s = 0``),
