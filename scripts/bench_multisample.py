@@ -92,7 +92,7 @@ def time_modes(mi, dr, scene, runs) -> dict:
 
 
 def srgb8(img):
-    import mitsuba as mi
+    """8-bit sRGB values (as floats) of a linear image."""
     lin = np.clip(img, 0, None)
     s = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
     return np.round(np.clip(s, 0, 1) * 255)

@@ -170,7 +170,6 @@ def main(argv=None):
                     ["sdfgrid analytic (128^3, permuted)", f"{t_sdf['build_s']:.2f}", f"{t_sdf['first_ms']:.0f}",
                      " / ".join(", ".join(f"{t:.0f}" for t in r["times"]) for r in res_t["sdf"]),
                      ", ".join(f"{t:.0f}" for t in t_sdf["round_medians"]), f"{ms_:.0f}"]])
-    from isomitsuba.preflight import find_llvm
     text = f"""## BrainSmall: `isosurface` vs native `sdfgrid`, path traced
 
 Command: `{command}`

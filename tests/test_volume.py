@@ -5,7 +5,6 @@ byte by byte where a test needs a malformed file. Every error test checks that t
 message names what was expected and what was found.
 """
 
-import os
 import pickle
 import struct
 from pathlib import Path
