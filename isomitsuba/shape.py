@@ -550,7 +550,10 @@ class IsoSurface:
             scale = dr.maximum(scale, dr.abs(v))
         g = dr.norm(mi.Vector3f(exact_gradient(c, u)))
         coords = mi.Float(dr.max(dr.abs(p_grid)))
-        cells = dr.minimum((dr.abs(f) + 4e-6 * scale) / g, dr.sqrt(3)) + coords * 2.0 ** -22
+        # rcp, not '/': a flat cell (g == 0) gives inf (capped below), not an exception
+        # in scalar variants
+        cells = (dr.minimum((dr.abs(f) + 4e-6 * scale) * dr.rcp(g), dr.sqrt(3))
+                 + coords * 2.0 ** -22)
         cells = dr.select(dr.isfinite(cells), cells, dr.sqrt(3))
         world = dr.max(dr.abs(si.p)) * 2.0 ** -23
         return dr.select(active, cells * self._stretch + world, 0)
