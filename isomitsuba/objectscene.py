@@ -113,7 +113,7 @@ def _rotation(seed):
     return q * np.sign(np.linalg.det(q))
 
 
-def object_geometry(kind: str, index: int):
+def object_geometry(kind: str):
     """Vertices (object space, centred) and faces of one object of ``kind``."""
     if kind == "sphere":
         return uv_sphere(0.38)
@@ -154,7 +154,7 @@ def object_scene(n: int, width: int = 512, height: int = 512, spp: int = 9,
     }
     centres = hex_spiral(n) * SPACING
     for i, (kind, (x, y)) in enumerate(zip(object_kinds(n), centres)):
-        verts, faces = object_geometry(kind, i)
+        verts, faces = object_geometry(kind)
         # Small objects sit off-centre in their slot, so they are not on a pixel centre
         jitter = np.array([0.17, -0.11, 0.0]) if kind in ("small", "tiny") else 0
         verts = verts @ _rotation(i).T + np.array([x, y, 0.15 * math.sin(i)]) + jitter

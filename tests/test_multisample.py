@@ -327,3 +327,23 @@ def test12_benchmark_script_smoke(mods):
     x, y = bm.project(mi, scene.sensors()[0], np.array([1.0, 0.5, 0.0]))
     assert x > 32 and y < 32
     assert x - 32 == pytest.approx(32 / (12 * np.tan(np.radians(20))), rel=1e-6)
+
+
+def test13_object_scenes(mods):
+    """The study's object scenes: the hexagonal spiral's points are distinct and a unit
+    apart from their nearest neighbour, every N up to 61 loads with N meshes, and the
+    tiny / small objects are below / about two pixels across at 512^2."""
+    mi, dr = mods
+    from isomitsuba import objectscene as osc
+    p = osc.hex_spiral(61)
+    dist = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(61) * 9
+    assert np.allclose(dist.min(axis=1), 1.0) and dist.min() > 0.99
+    scene = mi.load_dict(osc.object_scene(61, 32, 32))
+    assert sum(s.is_mesh() for s in scene.shapes()) == 61
+    assert osc.object_kinds(7) == ["sphere", "cube", "torus", "cylinder", "small", "tiny",
+                                   "sphere"]
+    px = 512 / (2 * osc.CAMERA_DISTANCE * np.tan(np.radians(osc.FOV / 2)))   # per unit
+    assert 2 * osc.TINY_RADIUS * px < 1 < 2 * osc.SMALL_RADIUS * px < 2.5
+    for bad in (0, 62):
+        with pytest.raises(ValueError, match="1..61"):
+            osc.object_scene(bad)
