@@ -5,9 +5,9 @@ A pixel's primary ray hits a triangle of a native mesh or a cell of an iso-surfa
 sub-pixel rays of that pixel are then intersected only with
 
 * **meshes**: the triangles hit by the primary rays of the pixel and its neighbours
-  (a (2r+1)^2 pixel neighbourhood; a per-pixel list of the distinct ones, built once
-  per frame, that each sub-ray loops over), Moller-Trumbore in float32 on a
-  world-space copy of the scene's triangles;
+  (a (2r+1)^2 pixel neighbourhood; optionally also the triangles across their edges;
+  a per-pixel list of the distinct ones, built once per frame, that each sub-ray loops
+  over), Moller-Trumbore in float32 on a world-space copy of the scene's triangles;
 * **iso-surfaces**: the (2r+1)^3 cells around the cell its own primary ray hit (or, if
   that ray missed the iso-surface, the first neighbour's that did, centre first), by
   the shape's own traversal limited to that block
@@ -53,9 +53,13 @@ class TriangleTable:
     start: mi.UInt32           # by mesh number
     shapes: mi.ShapePtr        # by mesh number
     count: int
+    edges: object = None       # 3 edge-adjacent triangles per triangle (or MISS), if built
 
     @classmethod
-    def of_scene(cls, scene) -> TriangleTable:
+    def of_scene(cls, scene, edges: bool = False) -> TriangleTable:
+        """The table of ``scene``'s meshes; with ``edges``, also every triangle's
+        neighbours across its three edges (shared vertex indices; none across seams of
+        duplicated vertices)."""
         meshes = [s for s in scene.shapes()
                   if s.is_mesh() and not hasattr(s, "isosurface") and s.face_count() > 0]
         verts, faces, owner, start, first_by_reg = [], [], [], [], {}
@@ -85,7 +89,11 @@ class TriangleTable:
                     start=dr.copy(mi.UInt32(np.array(start or [0], dtype=np.uint32))),
                     shapes=mi.ShapePtr(meshes) if meshes else dr.zeros(mi.ShapePtr, 1),
                     count=n_faces)
-        dr.eval(table.vertices, table.faces, table.first, table.owner, table.start)
+        if edges and faces:
+            table.edges = dr.copy(mi.UInt32(edge_neighbours(
+                np.concatenate(faces).reshape(-1, 3))))
+        dr.eval(table.vertices, table.faces, table.first, table.owner, table.start,
+                table.edges)
         return table
 
     def index_of(self, si) -> mi.UInt32:
@@ -132,6 +140,28 @@ class TriangleTable:
         return pi
 
 
+def edge_neighbours(faces: np.ndarray) -> np.ndarray:
+    """For each triangle of ``faces`` (F, 3), the triangles across its edges (v0 v1,
+    v1 v2, v2 v0), flat (3 F,), ``MISS`` on a border edge. An edge shared by more than
+    two triangles keeps one of the others."""
+    f = np.asarray(faces, dtype=np.int64)
+    n = len(f)
+    a = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    b = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    key = np.minimum(a, b) * (f.max() + 1) + np.maximum(a, b)
+    tri = np.tile(np.arange(n), 3)
+    slot = np.repeat(np.arange(3), n)
+    order = np.argsort(key, kind="stable")
+    key_s, tri_s = key[order], tri[order]
+    out = np.full(3 * n, MISS, dtype=np.uint32)
+    # Neighbouring entries with the same key are the two sides of one edge
+    same = np.flatnonzero(key_s[1:] == key_s[:-1])
+    i, j = order[same], order[same + 1]
+    out[tri[i] * 3 + slot[i]] = tri_s[same + 1]
+    out[tri[j] * 3 + slot[j]] = tri_s[same]
+    return out
+
+
 def neighbourhood(width: int, height: int, pixel, radius: int):
     """Flat indices of the pixels within ``radius`` (Chebyshev) of ``pixel``, clamped to
     the image, centre first (a list of ``(2 radius + 1)^2`` UInt32 arrays)."""
@@ -142,25 +172,29 @@ def neighbourhood(width: int, height: int, pixel, radius: int):
             for dx, dy in offsets]
 
 
-def candidate_lists(triangles, width: int, height: int, radius: int):
-    """Per pixel, the distinct triangles its neighbourhood's primary rays hit: a flat
-    list of ``slots = (2 radius + 1)^2`` entries per pixel, filled from the front, and
-    the count. Built once per frame, so that each sub-ray loops over the distinct
-    candidates only (masked duplicates would still cost a test in a SIMD lane)."""
+def candidate_lists(triangles, width: int, height: int, radius: int, edges=None):
+    """Per pixel, the distinct triangles its neighbourhood's primary rays hit (and,
+    with ``edges``, those across their edges): a flat list of ``slots`` entries per
+    pixel, filled from the front, and the count. Built once per frame, so that each
+    sub-ray loops over the distinct candidates only (masked duplicates would still
+    cost a test in a SIMD lane)."""
     pixel = dr.arange(mi.UInt32, width * height)
-    around = neighbourhood(width, height, pixel, radius)
-    slots = len(around)
+    hits = [dr.gather(mi.UInt32, triangles, q)
+            for q in neighbourhood(width, height, pixel, radius)]
+    found = list(hits)
+    if edges is not None:
+        for tri in hits:
+            found += [dr.gather(mi.UInt32, edges, 3 * tri + k, tri != MISS)
+                      for k in range(3)]
+    slots = len(found)
     lists = dr.full(mi.UInt32, MISS, slots * width * height)
     count = mi.UInt32(0)
-    seen = []
-    for q in around:
-        tri = dr.gather(mi.UInt32, triangles, q)
+    for i, tri in enumerate(found):
         fresh = tri != MISS
-        for earlier in seen:
+        for earlier in found[:i]:
             fresh &= tri != earlier
         dr.scatter(lists, tri, pixel * slots + count, fresh)
         count += dr.select(fresh, 1, 0)
-        seen.append(tri)
     dr.eval(lists, count)
     return lists, count, slots
 

@@ -44,6 +44,11 @@ import isomitsuba.hitreuse  # noqa: E402,F401  (registry ids)
 DOC = REPO / "docs" / "results-multisample.md"
 FIGURES = REPO / "docs" / "figures"
 MODES = ("single", "supersample", "hitreuse", "fallback")
+# Configurations timed and scored: the four modes, and the hit-reuse modes with the
+# triangles across the hit triangles' edges as candidates too (meshes only)
+CONFIGS = {m: {"mode": m} for m in MODES}
+EDGE_CONFIGS = {"hitreuse+edges": {"mode": "hitreuse", "edges": True},
+                "fallback+edges": {"mode": "fallback", "edges": True}}
 DIFF_LEVELS = 4
 # The study's Table 2 (seconds, its own engine without a BVH, 512^2, 9 samples) and
 # Table 1 (BrainSmall): single / supersampling / hit-reuse
@@ -75,12 +80,13 @@ def render_ms(mi, dr, scene, integrator):
     return (time.perf_counter() - t0) * 1e3, np.array(img)
 
 
-def time_modes(mi, dr, scene, runs) -> dict:
-    """Per mode: first render, median of ``runs`` after 2 warm-ups, JIT totals."""
+def time_modes(mi, dr, scene, runs, configs) -> dict:
+    """Per configuration: first render, median of ``runs`` after 2 warm-ups, JIT
+    totals."""
     import bench_core as bc
     out = {}
-    for mode in MODES:
-        integ = mi.load_dict({"type": "multisample", "mode": mode})
+    for mode, props in configs.items():
+        integ = mi.load_dict({"type": "multisample", **props})
         dr.kernel_history()                          # clear
         first, _ = render_ms(mi, dr, scene, integ)
         jit = bc.jit_summary(dr, dr.kernel_history())
@@ -98,13 +104,14 @@ def srgb8(img):
     return np.round(np.clip(s, 0, 1) * 255)
 
 
-def errors(mi, scene, ref, ref_seen, small_ids, all_ids, spp) -> dict:
-    """Per mode: image, RMSE, % pixels differing, objects lost, rays and candidates."""
+def errors(mi, scene, ref, ref_seen, small_ids, all_ids, spp, configs) -> dict:
+    """Per configuration: image, RMSE, % pixels differing, objects lost, rays and
+    candidates."""
     out = {}
     ref8 = srgb8(ref)
     pixels = ref.shape[0] * ref.shape[1]
-    for mode in MODES:
-        integ = mi.load_dict({"type": "multisample", "mode": mode, "record_hits": True})
+    for mode, props in configs.items():
+        integ = mi.load_dict({"type": "multisample", "record_hits": True, **props})
         img = np.array(mi.render(scene, integrator=integ))
         st = integ.stats
         seen = st["seen"]
@@ -120,10 +127,10 @@ def errors(mi, scene, ref, ref_seen, small_ids, all_ids, spp) -> dict:
             "all_lost": len((ref_seen & all_ids) - seen),
             # Rays through Embree / the full traversal: hit-reuse's primary rays and
             # fallback rays, or every ray
-            "scene_rays": (pixels + st["fallback_rays"] if mode in ("hitreuse", "fallback")
-                           else sub_rays),
+            "scene_rays": (pixels + st["fallback_rays"] if props["mode"] in
+                           ("hitreuse", "fallback") else sub_rays),
             "fallback_rays": st["fallback_rays"],
-            "candidates_per_ray": st["candidates_tested"] / sub_rays if mode in
+            "candidates_per_ray": st["candidates_tested"] / sub_rays if props["mode"] in
             ("hitreuse", "fallback") else 0.0,
         }
     return out
@@ -252,7 +259,7 @@ def plot_time(results, path):
     import matplotlib.pyplot as plt
     ns = sorted(results)
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for mode in MODES:
+    for mode in results[ns[0]]["times"]:
         a.plot(ns, [results[n]["times"][mode]["median_ms"] for n in ns], "o-", label=mode)
     a.set_xlabel("objects"), a.set_ylabel("ms / frame (median)")
     a.set_title("isomitsuba, Embree BVH (this machine)", fontsize=9)
@@ -281,7 +288,7 @@ def update_doc(text):
 
 def mode_rows(times, errs, label):
     rows = []
-    for mode in MODES:
+    for mode in times:
         t, e = times[mode], errs[mode]
         rows.append([label, mode, fmt(t["median_ms"], ".1f"),
                      fmt(t["median_ms"] / times["supersample"]["median_ms"], ".2f"),
@@ -313,10 +320,11 @@ def main(argv=None) -> int:
     rows = []
     for n in ns:
         scene = mi.load_dict(object_scene(n, args.res, args.res, args.spp, "regular"))
-        times = time_modes(mi, dr, scene, args.runs)
+        configs = {**CONFIGS, **EDGE_CONFIGS}
+        times = time_modes(mi, dr, scene, args.runs, configs)
         ref, ref_seen, ref_s = reference(mi, scene, args.ref_spp)
         all_ids, small_ids = object_ids(mi, scene, n)
-        errs = errors(mi, scene, ref, ref_seen, small_ids, all_ids, args.spp)
+        errs = errors(mi, scene, ref, ref_seen, small_ids, all_ids, args.spp, configs)
         # Where the small objects that hit-reuse loses are (for the crops)
         lost = {int(isomitsuba.hitreuse.registry_id(sh)[0]): sh for sh in scene.shapes()}
         lost_ids = (ref_seen & small_ids) - errs["hitreuse"]["seen"]
@@ -331,9 +339,9 @@ def main(argv=None) -> int:
     brain_rows = []
     if not args.no_brain:
         scene = brain_scene(mi, args.res, args.spp, "regular")
-        times = time_modes(mi, dr, scene, args.runs)
+        times = time_modes(mi, dr, scene, args.runs, CONFIGS)
         ref, _, ref_s = reference(mi, scene, args.ref_spp)
-        errs = errors(mi, scene, ref, set(), set(), set(), args.spp)
+        errs = errors(mi, scene, ref, set(), set(), set(), args.spp, CONFIGS)
         brain_rows = mode_rows(times, errs, "BrainSmall")
         for r in brain_rows:
             print(" | ".join(map(str, r)), flush=True)
@@ -368,7 +376,8 @@ def main(argv=None) -> int:
         f"from the reference. \"small lost\": small/tiny objects the reference sees that "
         f"no ray of the mode hits (of those the reference sees). \"rays through scene\": "
         f"rays traced with Embree / the full iso-surface traversal (hit-reuse: the "
-        f"primary rays, plus the fallback's).", "",
+        f"primary rays, plus the fallback's). \"+edges\": mesh candidates also take the "
+        f"triangles across the edges of each hit triangle (the integrator's `edges`).", "",
         "## Table 2: object scenes", "",
         table(HEADER, rows), "",
         "The study's Table 2 (seconds per frame, its engine, for comparison of trends only):",

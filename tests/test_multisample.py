@@ -347,3 +347,37 @@ def test13_object_scenes(mods):
     for bad in (0, 62):
         with pytest.raises(ValueError, match="1..61"):
             osc.object_scene(bad)
+
+
+def test14_edge_neighbours(mods):
+    """Edge adjacency of closed meshes: every triangle has three neighbours, the
+    relation is symmetric, and neighbours share exactly two vertices; the UV sphere's
+    pole seams (duplicated vertices) are its only border edges."""
+    mi, dr = mods
+    from isomitsuba.hitreuse import MISS, edge_neighbours
+    from isomitsuba.objectscene import cube, torus, uv_sphere
+    for v, f in (cube(1.0), torus(1.0, 0.3, 24, 8)):
+        e = edge_neighbours(f).reshape(-1, 3)
+        assert (e != MISS).all()
+        for t in range(len(f)):
+            for k in range(3):
+                other = int(e[t, k])
+                assert t in e[other] and len(set(f[t]) & set(f[other])) == 2
+    v, f = uv_sphere(1.0, 12, 6)
+    e = edge_neighbours(f).reshape(-1, 3)
+    assert (e == MISS).sum() == 2 * 12                   # one seam edge per pole triangle
+
+
+def test15_edge_candidates_reduce_the_hit_reuse_error(mods):
+    """With the triangles across the hit triangles' edges as candidates too, fewer
+    sub-rays fall between candidates: hit-reuse's error against supersampling drops.
+    Measured: here (96^2, 13 objects, triangles far below a pixel) 0.162 -> 0.121; at
+    256^2 with 61 objects 0.186 -> 0.057 against a 64-spp reference."""
+    mi, dr = mods
+    from isomitsuba.objectscene import object_scene
+    scene = mi.load_dict(object_scene(13, 96, 96))
+    ref, _ = render(mi, scene, "supersample")
+    plain, _ = render(mi, scene, "hitreuse")
+    edges, _ = render(mi, scene, "hitreuse", edges=True)
+    rmse = lambda a: float(np.sqrt(np.mean((a - ref) ** 2)))  # noqa: E731
+    assert rmse(edges) < 0.85 * rmse(plain)

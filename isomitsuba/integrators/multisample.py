@@ -18,6 +18,11 @@
      - integer
      - Candidate neighbourhood: primary hits of the (2r+1)^2 pixels around the pixel
        (meshes), the (2r+1)^3 cells around the hit cell (iso-surfaces). (Default: 1)
+   * - edges
+     - boolean
+     - Mesh candidates also take the triangles across the edges of each hit triangle
+       (sub-pixel rays landing in a neighbouring triangle no primary ray hit).
+       (Default: false, the study's scheme)
    * - pass_samples
      - integer
      - Sub-pixel samples per pixel traced in one wavefront; larger counts run in
@@ -80,6 +85,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             raise ParameterError(f"multisample: pass_samples must be >= 1, got "
                                  f"{self.pass_samples}")
         self.record_hits = bool(props.get("record_hits", False))
+        self.edges = bool(props.get("edges", False))
         shading = mi.Properties()
         shading["shadows"] = False
         for key in SHADING_PARAMETERS:
@@ -157,7 +163,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         """The scene's triangle table, built once per scene (its time in stats)."""
         if self._table is None or self._table[0] is not scene:
             t0 = time.perf_counter()
-            self._table = (scene, hitreuse.TriangleTable.of_scene(scene))
+            self._table = (scene, hitreuse.TriangleTable.of_scene(scene, self.edges))
             self.stats["table_s"] = time.perf_counter() - t0
         return self._table[1]
 
@@ -174,7 +180,8 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(iso._shape_ptr)),
                            si.prim_index, hitreuse.MISS) for iso in isos]
         dr.eval(triangles, cells)
-        return hitreuse.candidate_lists(triangles, width, height, self.radius), cells
+        return hitreuse.candidate_lists(triangles, width, height, self.radius,
+                                        table.edges if self.edges else None), cells
 
     def _reuse(self, scene, ray, pixel, width, height, isos, table, primary):
         """The closest hit of each sub-pixel ray over its pixel's candidates; with
@@ -261,7 +268,8 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         return []
 
     def to_string(self):
-        return f"MultisampleIntegrator[mode={self.mode}, radius={self.radius}]"
+        return (f"MultisampleIntegrator[mode={self.mode}, radius={self.radius}, "
+                f"edges={self.edges}]")
 
 
 mi.register_integrator("multisample", lambda props: MultisampleIntegrator(props))
