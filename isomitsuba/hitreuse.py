@@ -174,8 +174,8 @@ def neighbourhood(width: int, height: int, pixel, radius: int):
 
 def candidate_lists(triangles, width: int, height: int, radius: int, edges=None):
     """Per pixel, the distinct triangles its neighbourhood's primary rays hit (and,
-    with ``edges``, those across their edges): a flat list of ``slots`` entries per
-    pixel, filled from the front, and the count. Built once per frame, so that each
+    with ``edges``, those across their edges): ``slots`` lists, slot-major (entry j of
+    pixel p at ``j * pixels + p``), filled from the front, and the count. Built once per frame, so that each
     sub-ray loops over the distinct candidates only (masked duplicates would still
     cost a test in a SIMD lane)."""
     pixel = dr.arange(mi.UInt32, width * height)
@@ -187,14 +187,18 @@ def candidate_lists(triangles, width: int, height: int, radius: int, edges=None)
             found += [dr.gather(mi.UInt32, edges, 3 * tri + k, tri != MISS)
                       for k in range(3)]
     slots = len(found)
-    lists = dr.full(mi.UInt32, MISS, slots * width * height)
-    count = mi.UInt32(0)
+    # Compaction in registers: slot j takes the j-th distinct candidate (its position is
+    # the count of distinct ones before it); one kernel, no scatters into one list
+    # (each of those would be a kernel of its own)
+    count, out = mi.UInt32(0), [mi.UInt32(MISS) for _ in range(slots)]
     for i, tri in enumerate(found):
-        fresh = tri != MISS
+        keep = tri != MISS
         for earlier in found[:i]:
-            fresh &= tri != earlier
-        dr.scatter(lists, tri, pixel * slots + count, fresh)
-        count += dr.select(fresh, 1, 0)
+            keep &= tri != earlier
+        for j in range(i + 1):
+            out[j] = dr.select(keep & (count == j), tri, out[j])
+        count += dr.select(keep, 1, 0)
+    lists = dr.concat(out)               # slot-major: slot j of pixel p at j * pixels + p
     dr.eval(lists, count)
     return lists, count, slots
 
@@ -206,9 +210,10 @@ def nearest_triangle(table: TriangleTable, ray, lists, count, slots: int, pixel,
     best_t, best_tri = mi.Float(dr.inf), mi.UInt32(MISS)
     best_b1, best_b2 = mi.Float(0), mi.Float(0)
     n = dr.gather(mi.UInt32, count, pixel, active)
+    pixels = mi.UInt32(dr.width(count))
     i = mi.UInt32(0)
     while dr.hint(i < n, max_iterations=slots, label="hitreuse_candidates"):
-        tri = dr.gather(mi.UInt32, lists, pixel * slots + i)
+        tri = dr.gather(mi.UInt32, lists, i * pixels + pixel)
         hit, t, b1, b2 = table.intersect(ray, tri, True)
         closer = hit & (t < best_t)
         best_t = dr.select(closer, t, best_t)
