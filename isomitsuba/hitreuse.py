@@ -210,7 +210,7 @@ def nearest_triangle(table: TriangleTable, ray, lists, count, slots: int, pixel,
     best_t, best_tri = mi.Float(dr.inf), mi.UInt32(MISS)
     best_b1, best_b2 = mi.Float(0), mi.Float(0)
     n = dr.gather(mi.UInt32, count, pixel, active)
-    pixels = mi.UInt32(dr.width(count))
+    pixels = dr.opaque(mi.UInt32, dr.width(count))    # opaque: no kernel per resolution
     i = mi.UInt32(0)
     while dr.hint(i < n, max_iterations=slots, label="hitreuse_candidates"):
         tri = dr.gather(mi.UInt32, lists, i * pixels + pixel)

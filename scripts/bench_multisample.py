@@ -189,10 +189,6 @@ def brain_scene(mi, res, spp, pattern="regular"):
 
 
 # ------------------------------------------------------------------ report
-def fmt(x, spec):
-    return format(x, spec)
-
-
 def table(header, rows):
     import bench_core as bc
     return bc.table(header, rows)
@@ -290,12 +286,12 @@ def mode_rows(times, errs, label):
     rows = []
     for mode in times:
         t, e = times[mode], errs[mode]
-        rows.append([label, mode, fmt(t["median_ms"], ".1f"),
-                     fmt(t["median_ms"] / times["supersample"]["median_ms"], ".2f"),
-                     fmt(t["first_ms"], ".0f"), t["jit"]["compiled"],
-                     fmt(e["rmse"], ".5f"), fmt(e["differ_pct"], ".2f"),
+        rows.append([label, mode, format(t["median_ms"], ".1f"),
+                     format(t["median_ms"] / times["supersample"]["median_ms"], ".2f"),
+                     format(t["first_ms"], ".0f"), t["jit"]["compiled"],
+                     format(e["rmse"], ".5f"), format(e["differ_pct"], ".2f"),
                      f"{e['small_lost']}/{e['small_seen_ref']}", e["all_lost"],
-                     e["scene_rays"], fmt(e["candidates_per_ray"], ".2f")])
+                     e["scene_rays"], format(e["candidates_per_ray"], ".2f")])
     return rows
 
 
