@@ -2,7 +2,7 @@
 # a fraction of a second when everything is already there).
 PYTHON := .venv/bin/python
 
-.PHONY: setup demo test bench clean distclean
+.PHONY: setup demo test test-quick bench clean distclean
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -19,6 +19,10 @@ test: setup
 	    exit 1; \
 	fi; \
 	exit $$rc
+
+# The quick tier: everything but the tests marked slow (subprocesses, end to end, browser, cluster)
+test-quick: setup
+	@$(PYTHON) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 bench: setup
 	$(PYTHON) scripts/bench_core.py
