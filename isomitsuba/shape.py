@@ -118,6 +118,7 @@ from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradien
                            virtual_voxel_gradient)
 from .data import resolve_data_file
 from .errors import ParameterError, check_choice
+from .traversal import dda, march
 from .traversal.dda import CORNERS, BrickLevel, GridBuffers, Hit, first_cell, gather
 from .traversal.macrocell import brick_minmax, empty_distance, occupied_box
 from .traversal.march import first_segment, place_hit
@@ -279,6 +280,12 @@ class IsoSurface:
         # World distance a spawned ray needs beyond 2 hit_error (see cell/__init__.py)
         self.spawn_floor = self._method.spawn_floor * self._stretch
         self._grid = self._build_grid()
+        # Iterations a traversal loop may take (opaque: no kernel per grid size); a lane
+        # that reaches it ends with no hit and is counted (traversal_exhausted)
+        self.step_budget = (march.step_budget(self.volume.shape_xyz, self.step)
+                            if self.traversal == "march"
+                            else dda.step_budget(self.volume.shape_xyz))
+        self._budget = dr.opaque(mi.UInt32, self.step_budget)
         self.set_iso(iso)
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
@@ -366,6 +373,11 @@ class IsoSurface:
         or samples for ``march``): the cost measure of the benchmarks."""
         return self._trace(ray, active)[1]
 
+    def traversal_exhausted(self, ray, active=True):
+        """Rays whose traversal loop ran out of its step budget (:attr:`step_budget`)
+        and so ended with no hit: never one unless a step fails to advance (a bug)."""
+        return self._trace(ray, active)[2]
+
     def ray_intersect_block(self, ray, cell, radius=1, active=True):
         """First hit of ``ray`` among the cells within ``radius`` cells (Chebyshev) of
         ``cell`` (the node index a hit reports as ``prim_index``), ``t = inf`` where
@@ -378,8 +390,9 @@ class IsoSurface:
         return self._trace(ray, active, box)[0]
 
     def _trace(self, ray, active, box=None):
-        """(preliminary intersection, traversal steps) of ``ray``; ``box`` (grid-space
-        corners, per lane) limits the search further to a part of the grid."""
+        """(preliminary intersection, traversal steps, budget exhausted) of ``ray``;
+        ``box`` (grid-space corners, per lane) limits the search further to a part of
+        the grid."""
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -409,13 +422,14 @@ class IsoSurface:
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         s_end = mi.Float(t_far - t_near)
         if self.traversal == "march":
-            found, cell, sigma, steps = self._march(o_e, d, s_end, active)
+            found, cell, sigma, steps, exhausted = self._march(o_e, d, s_end, active)
             s64 = t_near + mi.Float64(sigma)
         else:
-            hit = first_cell(self._grid, o_e, d, s_end, self._iso, self._bracket, active)
+            hit = first_cell(self._grid, o_e, d, s_end, self._iso, self._bracket, active,
+                             self._budget)
             sigma = self._refine_found(hit, o_e64, d64, d)
             s64 = t_near + (mi.Float64(hit.s_cell) + mi.Float64(sigma))
-            found, cell, steps = hit.found, hit.cell, hit.steps
+            found, cell, steps, exhausted = hit.found, hit.cell, hit.steps, hit.exhausted
 
         # ---- Back to the world ray's parameter; keep the float32 rounding residual
         t64 = s64 * dr.rcp(d_len)
@@ -432,18 +446,19 @@ class IsoSurface:
             pi.shape = dr.select(found, self._shape_ptr, self._no_shape)
         elif found and self._shape_ptr is not None:
             pi.shape = self._shape_ptr
-        return pi, dr.select(active, steps, 0)
+        return pi, dr.select(active, steps, 0), active & exhausted
 
     @dr.syntax
     def _refine_found(self, hit, o_e64, d64, d):
         """:meth:`_refine_hit` where the loop found a bracket, 0 elsewhere: a symbolic
         `if`, so SIMD packets without a hit (background) skip the refinement."""
         # Unpacked: the `if` passes plain arrays in, not the Hit dataclass
-        found, cell, s_cell, lo, hi, steps = (hit.found, hit.cell, hit.s_cell, hit.lo,
-                                              hit.hi, hit.steps)
+        found, cell, s_cell, lo, hi, steps, exhausted = (
+            hit.found, hit.cell, hit.s_cell, hit.lo, hit.hi, hit.steps, hit.exhausted)
         sigma = mi.Float(0)
         if found:
-            sigma = self._refine_hit(Hit(found, cell, s_cell, lo, hi, steps), o_e64, d64, d)
+            sigma = self._refine_hit(Hit(found, cell, s_cell, lo, hi, steps, exhausted),
+                                     o_e64, d64, d)
         return sigma
 
     def _refine_hit(self, hit, o_e64, d64, d):
@@ -479,12 +494,12 @@ class IsoSurface:
     def _march(self, o, d, s_end, active):
         """The stepping-ray traversal: (found, cell, s) from the grid entry ``o``."""
         step = mi.Float(self.step)                       # d is a unit vector: cells
-        found, lo, hi, f_lo, f_hi, steps = first_segment(self._grid, o, d, s_end, self._iso,
-                                                         step, active)
+        found, lo, hi, f_lo, f_hi, steps, exhausted = first_segment(
+            self._grid, o, d, s_end, self._iso, step, active, self._budget)
         s = place_hit(self._grid, o, d, self._iso, self.method, lo, hi, f_lo, f_hi, found)
         cells = mi.Vector3i([n - 2 for n in self.volume.shape_xyz])
         cell = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s, o))), 0, cells)
-        return found, cell, s, steps
+        return found, cell, s, steps, exhausted
 
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active

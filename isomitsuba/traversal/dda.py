@@ -145,8 +145,24 @@ class Hit:
     lo: mi.Float           # bracket in the cell's local parameter
     hi: mi.Float
     steps: mi.UInt32       # loop iterations: cells tested + empty-space leaps
+    exhausted: mi.Bool     # the step budget ended the walk (reported as no hit)
     DRJIT_STRUCT = {"found": mi.Bool, "cell": mi.Vector3i, "s_cell": mi.Float,
-                    "lo": mi.Float, "hi": mi.Float, "steps": mi.UInt32}
+                    "lo": mi.Float, "hi": mi.Float, "steps": mi.UInt32,
+                    "exhausted": mi.Bool}
+
+
+def step_budget(shape_xyz) -> int:
+    """Loop iterations a DDA walk through a grid of ``shape_xyz`` nodes may take.
+
+    Every iteration ends where the ray leaves its box, on a grid plane, and the planes
+    of each axis are crossed in order: a ray crosses at most ``sum(cells) + 3`` planes
+    inside the grid, and a tie (a ray through an edge or a vertex) costs one
+    zero-length iteration per extra plane, so a walk takes at most ``sum(cells) + 4``
+    iterations. Twice that plus 8 leaves room for rounding, and the budget is never
+    reached by a ray the loop handles correctly (``tests/test_bounds.py`` measures the
+    largest walk); a step that does not advance (a bug) ends at the budget instead of
+    looping forever."""
+    return 2 * (sum(n - 1 for n in shape_xyz) + 4) + 8
 
 
 def local_origin(o, d, s_cell, cell):
@@ -164,9 +180,12 @@ def entry_cell(o, d, cells):
 
 
 @dr.syntax
-def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
+def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active, budget) -> Hit:
     """Walk rays ``o + s d`` (grid space, ``s`` in ``[0, s_end]``, ``o`` inside the grid)
-    and return the first cell where ``bracket`` finds a root of the iso-surface."""
+    and return the first cell where ``bracket`` finds a root of the iso-surface.
+
+    At most ``budget`` iterations (a ``mi.UInt32``, opaque: :func:`step_budget`): a
+    lane still walking then ends with no hit and ``exhausted`` set."""
     cells = [n - 1 for n in grid.shape_xyz]
     n_cells = mi.Vector3i(*cells)
     pos = d > 0
@@ -181,6 +200,7 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
     steps = mi.UInt32(0)                  # iterations, for statistics
     f_in = mi.Float(0)                    # field at the entry of `idx`, from the previous cell
     carried = mi.Bool(False)              # f_in is valid (the previous box was a tested cell)
+    exhausted = mi.Bool(False)            # ended by the step budget
     active = mi.Bool(active)
 
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
@@ -228,5 +248,8 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
         f_in, carried = f1, occupied
         steps += 1
         active &= (hit == False) & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))  # noqa: E712
+        # ---- The step budget: a walk that has not ended by now never will
+        exhausted = active & (steps >= budget)
+        active &= steps < budget
 
-    return Hit(found, idx, s, lo, hi, steps)
+    return Hit(found, idx, s, lo, hi, steps, exhausted)

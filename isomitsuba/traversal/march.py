@@ -15,17 +15,30 @@ traversal; its cost falls as ``1 / step``.
 
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import mitsuba as mi
 
 from ..cell.marmitt import _brackets
 
 
+def step_budget(shape_xyz, step: float) -> int:
+    """Samples a march through a grid of ``shape_xyz`` nodes may take at ``step`` cells:
+    the clipped ray is at most the grid's diagonal long, so it ends after
+    ``ceil(diagonal / step)`` samples; twice that plus 8 leaves room for rounding."""
+    diagonal = math.sqrt(sum((n - 1) ** 2 for n in shape_xyz))
+    return 2 * math.ceil(diagonal / step) + 8
+
+
 @dr.syntax
-def first_segment(grid, o, d, s_end, iso, step, active):
+def first_segment(grid, o, d, s_end, iso, step, active, budget):
     """First segment ``[lo, hi]`` (ray parameter) whose end samples bracket ``iso``.
 
-    Returns ``(found, lo, hi, f_lo, f_hi, steps)``; ``step`` is in ray-parameter units.
+    Returns ``(found, lo, hi, f_lo, f_hi, steps, exhausted)``; ``step`` is in
+    ray-parameter units. At most ``budget`` samples (a ``mi.UInt32``, opaque:
+    :func:`step_budget`): a lane still marching then ends with no hit and
+    ``exhausted`` set.
     """
     # ------------------------- Loop state -------------------------
     s = mi.Float(0)                          # current sample
@@ -36,6 +49,7 @@ def first_segment(grid, o, d, s_end, iso, step, active):
     f_lo = mi.Float(0)
     f_hi = mi.Float(0)
     steps = mi.UInt32(0)
+    exhausted = mi.Bool(False)               # ended by the step budget
     active = mi.Bool(active)
 
     while dr.hint(active, label="isosurface_march"):
@@ -50,8 +64,11 @@ def first_segment(grid, o, d, s_end, iso, step, active):
         s, f_s = s_next, f_next
         steps += 1
         active &= (hit == False) & (s < s_end)  # noqa: E712
+        # ---- The step budget: a march that has not ended by now never will
+        exhausted = active & (steps >= budget)
+        active &= steps < budget
 
-    return found, lo, hi, f_lo, f_hi, steps
+    return found, lo, hi, f_lo, f_hi, steps, exhausted
 
 
 def place_hit(grid, o, d, iso, method, lo, hi, f_lo, f_hi, active, iterations=16):
