@@ -52,10 +52,21 @@ class Mutant:
     tests: tuple         # pytest arguments (files, ::nodes, -k expressions)
     what: str            # the bug, in words
     equivalent: str = ""  # why surviving is correct (no output can change), if it is
+    also: tuple = ()     # further (old, new) edits of the same module, applied together
+
+    @property
+    def edits(self):
+        return ((self.old, self.new),) + tuple(self.also)
+
+    def apply(self, text: str) -> str:
+        for old, new in self.edits:
+            text = text.replace(old, new)
+        return text
 
 
-def m(name, path, old, new, tests, what, equivalent=""):
-    return Mutant(name, path, old, new, tuple(shlex.split(tests)), what, equivalent)
+def m(name, path, old, new, tests, what, equivalent="", also=()):
+    return Mutant(name, path, old, new, tuple(shlex.split(tests)), what, equivalent,
+                  tuple(also))
 
 
 CELL = "isomitsuba/cell/"
@@ -103,8 +114,7 @@ MUTANTS = [
     m("secant-unclamped", CELL + "interpolation.py",
       "return dr.select(dr.isfinite(x), dr.clip(x, lo, hi), 0.5 * (lo + hi))",
       "return dr.select(dr.isfinite(x), x, 0.5 * (lo + hi))",
-      "tests/test_cell.py tests/test_stability.py -k test04",
-      "the secant point is not clamped to its bracket"),
+      "tests/test_regressions.py -k test05", "the secant point is not clamped to its bracket"),
     m("midpoint-is-entry", CELL + "interpolation.py",
       "        return 0.5 * (lo + hi)\n\n\nclass Linear", "        return lo\n\n\nclass Linear",
       "tests/test_cell.py", "`midpoint` returns the cell entry"),
@@ -120,7 +130,7 @@ MUTANTS = [
       "tests/test_cell.py", "the third trigonometric root repeats the second"),
     m("schwarze-f0-zero", CELL + "schwarze.py",
       "        first = dr.select(f0 == 0, s0, first)\n", "",
-      "tests/test_cell.py tests/test_stability.py -k test01",
+      "tests/test_regressions.py -k test04",
       "an exact zero at the cell entry is not the first root"),
     # ------------------------------------------------------------ normals
     m("exact-normal-yz", CELL + "normals.py",
@@ -142,7 +152,7 @@ MUTANTS = [
     m("grid-weight", CELL + "normals.py",
       "w = [(1 - u[0]) * (1 - u[1]) * (1 - u[2]), u[0] * (1 - u[1]) * (1 - u[2]),",
       "w = [(1 - u[0]) * (1 - u[1]) * (1 - u[2]), u[0] * u[1] * (1 - u[2]),",
-      "tests/test_normals.py", "a wrong trilinear weight for the grid normals"),
+      "tests/test_regressions.py -k test06", "a wrong trilinear weight for the grid normals"),
     # ------------------------------------------------------------ traversals
     m("dda-tie-strict", TRAV + "dda.py",
       "exit_x = (t_axis.x <= t_axis.y) & (t_axis.x <= t_axis.z)",
@@ -177,6 +187,11 @@ MUTANTS = [
       "box_size = dr.select(full, box_size, mi.Vector3i(level.size))",
       "box_size = dr.select(full, box_size, mi.Vector3i(2 * level.size))",
       "tests/test_traversal.py -k test01", "octree / nested leap over twice their node"),
+    m("march-accumulates", TRAV + "march.py",
+      "s_next = dr.minimum(mi.Float(steps + 1) * step, s_end)",
+      "s_next = dr.minimum(s + step, s_end)",
+      "tests/test_stability.py -k test15",
+      "fix #5 undone: march accumulates s + step (stalls on long grids)"),
     m("march-no-budget", TRAV + "march.py",
       "        active &= steps < budget\n\n    return found", "\n\n    return found",
       "tests/test_bounds.py -k test04", "the step budget does not end the march loop"),
@@ -191,20 +206,20 @@ MUTANTS = [
     # ------------------------------------------------------------ shape
     m("hit-error-no-eval-term", "isomitsuba/shape.py",
       "(dr.abs(f) + 4e-6 * scale)", "(dr.abs(f) + 0 * scale)",
-      "tests/test_regressions.py -k hit_error",
+      "tests/test_regressions.py -k test02",
       "hit_error without the float32 evaluation term"),
     m("hit-error-no-world-term", "isomitsuba/shape.py",
       "world = dr.max(dr.abs(si.p)) * 2.0 ** -23", "world = dr.max(dr.abs(si.p)) * 0",
-      "tests/test_regressions.py -k hit_error",
+      "tests/test_regressions.py -k test07",
       "hit_error without the float32 rounding of the world point"),
     m("si-p-float32", "isomitsuba/shape.py",
       "si.p = mi.Point3f(self._grid_to_world64 @ mi.Point3d(p_grid64))",
       "si.p = ray(pi.t)",
-      "tests/test_stability.py -k test21", "fix #7 undone: si.p = ray(t) in float32"),
+      "tests/test_regressions.py -k test03", "fix #7 undone: si.p = ray(t) in float32"),
     m("t-residual-dropped", "isomitsuba/shape.py",
       "pi.prim_uv = mi.Point2f(mi.Float(t64 - mi.Float64(t)), 0)",
       "pi.prim_uv = mi.Point2f(0, 0)",
-      "tests/test_stability.py -k test21", "the float32 rounding residual of t is dropped"),
+      "tests/test_regressions.py -k test03", "the float32 rounding residual of t is dropped"),
     m("zero-direction-hit", "isomitsuba/shape.py",
       "active &= (d_len > 0) & dr.isfinite(d_len)", "active &= dr.isfinite(d_len)",
       "tests/test_stability.py -k 'test13 or test14'",
@@ -213,6 +228,12 @@ MUTANTS = [
       "slack = 8 * max(self.volume.shape_xyz) * 2.0 ** -24", "slack = 1e-4",
       "tests/test_stability.py -k test09",
       "fix #2 undone: the refine bracket widened by a fixed 1e-4 cells"),
+    m("direction-unnormalised", "isomitsuba/shape.py",
+      "d64 = d64 * dr.rcp(d_len)", "d64 = d64",
+      "tests/test_stability.py -k test17",
+      "fix #6 undone: the loop runs on the unnormalised grid-space direction",
+      also=[("t64 = s64 * dr.rcp(d_len)", "t64 = s64"),
+            ("mi.Float64(ray.maxt) * d_len)", "mi.Float64(ray.maxt))")]),
     m("normal-faces-higher", "isomitsuba/shape.py",
       "mi.Normal3f(-grad[0], -grad[1], -grad[2])", "mi.Normal3f(grad[0], grad[1], grad[2])",
       "tests/test_shape.py", "normals face the higher-value side"),
@@ -364,11 +385,13 @@ def check(mutant) -> str:
     path = REPO / mutant.path
     if not path.exists():
         return f"{mutant.path} does not exist"
-    n = path.read_text().count(mutant.old)
-    if n != 1:
-        return f"pattern found {n} times in {mutant.path} (expected once)"
+    text = path.read_text()
+    for old, _ in mutant.edits:
+        n = text.count(old)
+        if n != 1:
+            return f"pattern {old[:60]!r} found {n} times in {mutant.path} (expected once)"
     try:
-        compile(path.read_text().replace(mutant.old, mutant.new), mutant.path, "exec")
+        compile(mutant.apply(text), mutant.path, "exec")
     except SyntaxError as e:
         return f"the mutated module does not compile: {e}"
     return ""
@@ -439,7 +462,7 @@ def main(argv=None) -> int:
             target = tree / mu.path
             original = target.read_text()
             if not args.baseline:
-                target.write_text(original.replace(mu.old, mu.new))
+                target.write_text(mu.apply(original))
             try:
                 outcome, seconds, tail = run_tests(tree, mu.tests, args.timeout)
             finally:

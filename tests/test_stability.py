@@ -555,27 +555,33 @@ MARCH_HANG = textwrap.dedent("""
     import mitsuba as mi
     from isomitsuba import shape
     length, step = int(sys.argv[1]), float(sys.argv[2])
+    # 0 at y = 0 and 1 at y = 1 (every brick holds 0.5: the ray is not clipped), and 1
+    # on the last layer: along y = 0.25 the field is 0.25, then rises to 1 in the last cell
     data = np.zeros((2, 2, length), np.float32)
+    data[:, 1, :] = 1.0
     data[:, :, -1] = 1.0
     iso = shape.IsoSurface({"data": data, "iso": 0.5, "traversal": "march", "step": step})
-    ray = mi.Ray3f(mi.Point3f(-1, 0.5, 0.5), mi.Vector3f(1, 0, 0))
+    ray = mi.Ray3f(mi.Point3f(-1, 0.25, 0.5), mi.Vector3f(1, 0, 0))
     print(float(np.array(iso.ray_intersect_preliminary(ray).t)[0]))
 """)
 
 
 @pytest.mark.skipif("march" not in traversals(), reason="no 'march' traversal")
 def test15_march_never_hangs_on_long_grids():
-    """Minimal reproduction: nodes (2, 2, 40000), zeros except the last layer (1), iso
-    0.5, traversal 'march' with step 1e-3, ray (-1, 0.5, 0.5) + t (1, 0, 0): expected
-    t = 39999.5; the call never returns. (The same at 30000 nodes finishes in ~1.5 s;
-    at 16384 .. 32768 cells the step silently doubles to one float32 ulp.)"""
+    """Minimal reproduction: nodes (2, 2, 40000), 0 at y = 0 and 1 at y = 1 and on the
+    last layer, iso 0.5, traversal 'march' with step 1e-3, ray (-1, 0.25, 0.5) + t (1, 0,
+    0): the field is 0.25 up to the last cell, where it reaches 0.5 a third of the way:
+    expected t = 39999 + 1/3. Accumulating s + step, the march stalls at s = 32768 (at
+    16384 .. 32768 cells the step silently doubles to one float32 ulp); the step budget
+    then ends it with no hit. (The earlier reproduction, zeros up to the last layer, no
+    longer walked the grid: the ray is clipped to the bricks that hold the iso-value.)"""
     try:
         done = subprocess.run([sys.executable, "-c", MARCH_HANG, "40000", "0.001"],
                               capture_output=True, text=True, timeout=12, cwd=REPO)
     except subprocess.TimeoutExpired:
         pytest.fail("march: no answer within 12 s (~1.5 s expected): an endless loop")
     assert done.returncode == 0, done.stderr[-2000:]
-    assert float(done.stdout.split()[-1]) == pytest.approx(39999.5, abs=1e-2)
+    assert float(done.stdout.split()[-1]) == pytest.approx(39999 + 1 / 3, abs=1e-2)
 
 
 def test16_nan_and_inf_samples_are_refused(mods):
