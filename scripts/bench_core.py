@@ -61,6 +61,8 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from isomitsuba.study.report import table  # noqa: E402
+
 # ------------------------------------------------------------------ Scene constants -----
 
 SCALE = 0.015748                     # world units per cell (2 units / 127 cells)
@@ -352,12 +354,6 @@ def fresh_process(python, home, res, iso) -> dict:
 
 # ------------------------------------------------------------------ Formatting ----------
 
-def table(header, rows) -> str:
-    cells = [[str(c) for c in header]] + [[str(c) for c in r] for r in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
-    line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
-    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
-    return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])
 
 
 def fmt(x, spec=".1f"):

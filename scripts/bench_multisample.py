@@ -40,6 +40,8 @@ import numpy as np  # noqa: E402
 
 import isomitsuba  # noqa: E402
 import isomitsuba.hitreuse  # noqa: E402,F401  (registry ids)
+from isomitsuba.study.report import table  # noqa: E402
+from isomitsuba.study.scenes import project  # noqa: E402
 
 DOC = REPO / "docs" / "results-multisample.md"
 FIGURES = REPO / "docs" / "figures"
@@ -189,24 +191,6 @@ def brain_scene(mi, res, spp, pattern="regular"):
 
 
 # ------------------------------------------------------------------ report
-def table(header, rows):
-    import bench_core as bc
-    return bc.table(header, rows)
-
-
-def project(mi, sensor, point):
-    """Pixel (x, y) of a world point for a perspective ``sensor`` (Mitsuba's camera
-    looks down its +z; its +x is the image's left, +y the image's top)."""
-    params = mi.traverse(sensor)
-    to_world = np.array(params["to_world"].matrix)[..., 0]
-    q = np.linalg.inv(to_world) @ np.append(point, 1.0)
-    w, h = (int(v) for v in sensor.film().size())
-    tan = np.tan(np.radians(float(params["x_fov"][0])) / 2)
-    x = w / 2 - w / 2 * (q[0] / q[2]) / tan
-    y = h / 2 - w / 2 * (q[1] / q[2]) / tan
-    return x, y
-
-
 def crops(mi, results, path):
     """The study's Fig. 19, 24x24-pixel crops (x8) of the reference, supersampling,
     hit-reuse and the fallback: at a small object that hit-reuse loses (the study's miss

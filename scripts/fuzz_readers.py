@@ -1,8 +1,8 @@
 """Fuzz every volume reader longer than the test suite does.
 
-Runs the targets of ``tests/test_fuzz_readers.py`` (same seeds, mutations and
-contract: a Volume or an IsoError, no hang, allocation bounded by the input size) with
-random (not derandomized) examples and no deadline, and reports per target. Exit
+Runs the targets of :mod:`isomitsuba.study.fuzz`, those of ``tests/test_fuzz_readers.py``
+(same seeds, mutations and contract: a Volume or an IsoError, no hang, allocation bounded
+by the input size), with random (not derandomized) examples and no deadline, and reports per target. Exit
 status 1 if any target failed; hypothesis prints the failing input and how to replay it.
 
     .venv/bin/python scripts/fuzz_readers.py                  # 2000 examples per target
@@ -12,28 +12,16 @@ status 1 if any target failed; hypothesis prints the failing input and how to re
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import tempfile
 import time
 import traceback
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def _load_fuzz_module():
-    """tests/test_fuzz_readers.py as a module (tests/ is not a package)."""
-    spec = importlib.util.spec_from_file_location(
-        "isomitsuba_fuzz_readers", ROOT / "tests" / "test_fuzz_readers.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+from isomitsuba.study import fuzz as fz
 
 
 def main(argv=None) -> int:
-    fz = _load_fuzz_module()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=2000, metavar="N",
                         help="examples per target (default: 2000)")

@@ -59,10 +59,12 @@ for _p in (str(REPO), str(REPO / "scripts")):
 import numpy as np  # noqa: E402
 
 import bench_core as bc  # noqa: E402
+from isomitsuba.study.fields import (ML_ALPHA, ML_FM, ml_gradient, ml_to_world,  # noqa: E402
+                                     ml_volume)
+from isomitsuba.study.report import lane_utilisation, pareto, table, to_srgb8  # noqa: E402
 
 # ------------------------------------------------------------------ Constants -----------
 
-ML_ALPHA, ML_FM = 0.25, 6.0          # Marschner-Lobb: alpha and f_M
 ML_ISO = 0.5
 ML_CAMERA = dict(origin=[2.6, -3.4, 2.6], target=[0.0, 0.0, -0.1], up=[0.0, 0.0, 1.0],
                  fov=30.0)
@@ -77,43 +79,6 @@ STUDY_SECONDS = {"march": 180.0, "octree": 14.0, "nested": 10.0}
 DEFAULTS = dict(method="marmitt", normals="exact", traversal="macrocell")
 FIGURES = ("fig23_methods.png", "fig24_normals.png", "fig22_schwarze_eps.png",
            "fig_traversal_timing.png", "speed_vs_error.png")
-
-
-# ------------------------------------------------------------------ Marschner-Lobb ------
-
-def ml_density(p: np.ndarray) -> np.ndarray:
-    """The Marschner-Lobb signal at world points ``p`` (N, 3) in [-1, 1]^3, float64."""
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    r = np.sqrt(x * x + y * y)
-    rho_r = np.cos(2 * np.pi * ML_FM * np.cos(np.pi * r / 2))
-    return (1 - np.sin(np.pi * z / 2) + ML_ALPHA * (1 + rho_r)) / (2 * (1 + ML_ALPHA))
-
-
-def ml_gradient(p: np.ndarray) -> np.ndarray:
-    """Analytic gradient of :func:`ml_density` at world points ``p`` (N, 3), (N, 3)."""
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    r = np.sqrt(x * x + y * y)
-    # d rho_r / dr = pi^2 f_M sin(2 pi f_M cos(pi r / 2)) sin(pi r / 2)
-    drho = np.pi ** 2 * ML_FM * np.sin(2 * np.pi * ML_FM * np.cos(np.pi * r / 2)) \
-        * np.sin(np.pi * r / 2)
-    k = ML_ALPHA / (2 * (1 + ML_ALPHA))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        per_r = np.where(r > 0, drho / np.where(r > 0, r, 1.0), 0.0)   # x / r, y / r
-    gz = -(np.pi / 2) * np.cos(np.pi * z / 2) / (2 * (1 + ML_ALPHA))
-    return np.stack([k * per_r * x, k * per_r * y, gz], axis=-1)
-
-
-def ml_volume(n: int) -> np.ndarray:
-    """Marschner-Lobb sampled at n^3 nodes (node-centred on [-1, 1]^3), float32 (Z, Y, X)."""
-    c = np.linspace(-1.0, 1.0, n)
-    z, y, x = np.meshgrid(c, c, c, indexing="ij")
-    return ml_density(np.stack([x, y, z], axis=-1)).astype(np.float32)
-
-
-def ml_to_world(n: int) -> np.ndarray:
-    """Grid -> world for an n^3 Marschner-Lobb grid: node (0, 0, 0) at (-1, -1, -1)."""
-    s = 2.0 / (n - 1)
-    return np.array([[s, 0, 0, -1.0], [0, s, 0, -1.0], [0, 0, s, -1.0], [0, 0, 0, 1.0]])
 
 
 # ------------------------------------------------------------------ Data sets -----------
@@ -358,15 +323,6 @@ def error_maps(ref: Reference, res: int, stride: int, t: np.ndarray, n: np.ndarr
             dis.reshape(m, m))
 
 
-def lane_utilisation(steps: np.ndarray, width: int) -> float:
-    """Predicted SIMD lane utilisation of the traversal loop: packets of ``width``
-    consecutive rays run until their longest ray ends, so the useful fraction is
-    ``sum(steps) / (width * sum over packets of max(steps))``."""
-    s = np.asarray(steps, dtype=np.float64)
-    pad = (-len(s)) % width
-    s = np.concatenate([s, np.zeros(pad)]).reshape(-1, width)
-    busy = s.max(axis=1).sum() * width
-    return float(s.sum() / busy) if busy else float("nan")
 
 
 def simd_width(dr) -> tuple[int, str]:
@@ -385,23 +341,10 @@ def simd_width(dr) -> tuple[int, str]:
     return (16 if "avx512f" in flags else 8 if "avx2" in flags else 4), "CPU flags"
 
 
-def pareto(xs, ys) -> list:
-    """Indices of the points not dominated (lower x and lower y are better), by x."""
-    order = sorted(range(len(xs)), key=lambda i: (xs[i], ys[i]))
-    front, best = [], math.inf
-    for i in order:
-        if ys[i] < best:
-            front.append(i)
-            best = ys[i]
-    return front
 
 
 # ------------------------------------------------------------------ Measurement ---------
 
-def to_srgb8(img) -> np.ndarray:
-    a = np.clip(np.asarray(img, dtype=np.float32)[..., :3], 0, 1)
-    a = np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055)
-    return (a * 255 + 0.5).astype(np.uint8)
 
 
 def run_dataset(mi, dr, ds: Dataset, configs: list, res: int, rounds: int, stride: int,
@@ -494,7 +437,7 @@ def main_table(res_ds: dict) -> str:
                      str(a["far"]),
                      fe(a["med"]), fe(a["rms"]), fe(a["p99"]), fe(a["max"]),
                      fe(a["ang_mean"], ".3g"), fe(a["ang_max"], ".3g")])
-    return bc.table(["configuration (method/normals/traversal)", "ms/frame (median)", "min ms",
+    return table(["configuration (method/normals/traversal)", "ms/frame (median)", "min ms",
                      "steps/ray",
                      "lanes", "hit/miss disagree", "lost / extra", "off > 1 cell",
                      "depth med (cells)",
@@ -1025,6 +968,8 @@ def parse_args(argv=None):
                         "ever add time); the tables show both")
     p.add_argument("--no-alone", action="store_true",
                    help="skip timing the default configuration alone in a fresh process")
+    p.add_argument("--list-configs", action="store_true",
+                   help="print the configuration labels, one a line, and exit")
     p.add_argument("--alone", default=None, help=argparse.SUPPRESS)   # child: KEY:LABEL
     args = p.parse_args(argv)
     if args.rounds < 1 or args.stride < 1 or args.res < 8:
@@ -1061,6 +1006,9 @@ def time_alone(key: str, label: str, args) -> list:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.list_configs:
+        print("\n".join(c.label for c in make_configs()))
+        return 0
     t_start = time.perf_counter()
     load_start = os.getloadavg()
     import isomitsuba
@@ -1243,7 +1191,7 @@ def write_report(out_path: Path, folder: Path, results: dict, figs: dict, args, 
                        f"steps, {r['acc']['dis_pct']:.2f} %)")
         study = {"march": "180 s (stepping)", "octree": "14 s", "nested": "10 s"}.get(name, "")
         rows.append(row + [study])
-    say(bc.table(["traversal"] + [f"{results[k]['dataset'].title}: ms (steps/ray, "
+    say(table(["traversal"] + [f"{results[k]['dataset'].title}: ms (steps/ray, "
                                   f"disagree)" for k in keys] + ["the study"], rows))
     say("")
     b = results.get("brain35")
@@ -1273,7 +1221,7 @@ def write_report(out_path: Path, folder: Path, results: dict, figs: dict, args, 
                        f"{r['acc']['lost']} / {r['acc']['extra']}, p99 {fe(r['acc']['p99'])}, "
                        f"max {fe(r['acc']['max'])}")
         rows.append(row)
-    say(bc.table(["eps"] + [f"{results[k]['dataset'].title}: lost / extra, depth p99, max"
+    say(table(["eps"] + [f"{results[k]['dataset'].title}: lost / extra, depth p99, max"
                             for k in keys], rows))
     say("")
 
@@ -1292,7 +1240,7 @@ def write_report(out_path: Path, folder: Path, results: dict, figs: dict, args, 
         "one cell of the reference (the others skipped a first crossing; their number is the "
         "same for every iteration count, see the 'off > 1 cell' column above).")
     say("")
-    say(bc.table(["iterations"] + [results[k]["dataset"].title for k in keys], rows))
+    say(table(["iterations"] + [results[k]["dataset"].title for k in keys], rows))
     say("")
 
     say("## Figures")

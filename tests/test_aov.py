@@ -8,22 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import isomitsuba
+from isomitsuba.study.fields import ball
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture(scope="module")
-def mi():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba
-    return mitsuba
-
-
-def ball(n=24):
-    g = np.linspace(-1, 1, n)
-    z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    return (1 - np.sqrt(x * x + y * y + z * z)).astype(np.float32)
 
 
 def scene_dict(mi, n=24):
@@ -69,9 +56,10 @@ def test01_channels(mi):
     assert steps.max() > 0
 
 
+@pytest.mark.slow
 def test02_cli_writes_named_channels(mi, tmp_path):
     xml = tmp_path / "aov.xml"
-    np.save(tmp_path / "ball.npy", ball())
+    np.save(tmp_path / "ball.npy", ball(24))
     xml.write_text(f"""<scene version="3.0.0">
         <integrator type="isoaov"><string name="aovs" value="dd:depth,id:iso"/></integrator>
         <sensor type="perspective"><float name="fov" value="40"/>

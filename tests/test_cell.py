@@ -5,14 +5,12 @@ field of the form a + b x + c y + d z + e xy + f yz + g xz + h xyz exactly)."""
 import numpy as np
 import pytest
 
-import isomitsuba
 
 CORNER_OFFSETS = np.array([(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)], float)
 
 
 @pytest.fixture(scope="module")
-def mods():
-    isomitsuba.set_variant("llvm_ad_rgb")
+def mods(variant):
     import drjit as dr
     import mitsuba as mi
     from isomitsuba import cell

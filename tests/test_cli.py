@@ -40,6 +40,7 @@ needs_brain = pytest.mark.skipif(not BRAIN.exists(),
 needs_llvm = pytest.mark.skipif(not llvm_ok(), reason="no libLLVM >= 17 for llvm_ad_rgb")
 
 
+@pytest.mark.slow
 @needs_brain
 @needs_llvm
 def test01_render_writes_exr_and_png(tmp_path):
@@ -60,6 +61,7 @@ def test01_render_writes_exr_and_png(tmp_path):
     assert not lit[0, 0] and not lit[-1, -1]
 
 
+@pytest.mark.slow
 @needs_brain
 @needs_llvm
 def test02_render_unknown_method(tmp_path):
@@ -73,6 +75,7 @@ def test02_render_unknown_method(tmp_path):
     assert not (tmp_path / "x.exr").exists()
 
 
+@pytest.mark.slow
 def test03_render_missing_scene(tmp_path):
     missing = tmp_path / "nothere.xml"
     proc = cli("render", missing, "-o", tmp_path / "x.exr")
@@ -80,6 +83,7 @@ def test03_render_missing_scene(tmp_path):
     assert proc.stderr.strip() == f"isomitsuba: error: scene file not found: {missing}"
 
 
+@pytest.mark.slow
 @needs_brain
 @needs_llvm
 def test04_render_unused_parameter(tmp_path):
@@ -88,12 +92,14 @@ def test04_render_unused_parameter(tmp_path):
     assert "isovalue" in proc.stderr and "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 def test05_render_bad_define(tmp_path):
     proc = cli("render", SCENE, "-o", tmp_path / "x.exr", "-D", "iso")
     assert proc.returncode == 2
     assert "-D expects key=value" in proc.stderr
 
 
+@pytest.mark.slow
 @needs_brain
 def test06_info_brainsmall():
     proc = cli("info", BRAIN)
@@ -103,6 +109,7 @@ def test06_info_brainsmall():
     assert "Otsu" in proc.stdout
 
 
+@pytest.mark.slow
 def test07_info_missing_file(tmp_path):
     proc = cli("info", tmp_path / "nothere.den")
     assert proc.returncode == 2
@@ -122,6 +129,7 @@ def test08_otsu_two_peaks():
     assert any(25 <= v <= 40 for v in valleys(counts3))
 
 
+@pytest.mark.slow
 def test09_sensor_index_out_of_range(tmp_path):
     """-s picks the sensor; an index the scene does not have is a one-line error."""
     proc = cli("render", SCENE, "-o", tmp_path / "b.exr", *SMALL, "-s", "3")
@@ -165,9 +173,7 @@ def two_sensors(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def mods():
-    import isomitsuba
-    isomitsuba.set_variant("llvm_ad_rgb")
+def mods(variant):
     import mitsuba as mi
     return mi
 
@@ -204,6 +210,7 @@ def test10_split_samples():
     assert split_samples(5, 1) == [5] and split_samples(3, 3) == [1, 1, 1]
 
 
+@pytest.mark.slow
 @needs_llvm
 def test11_one_pass_is_the_plain_render(mods, two_sensors, tmp_path):
     """--passes 1 (the default) writes exactly what one mi.render call gives."""
@@ -218,6 +225,7 @@ def test11_one_pass_is_the_plain_render(mods, two_sensors, tmp_path):
     assert np.array_equal(read_exr(mi, tmp_path / "a.exr"), expected)
 
 
+@pytest.mark.slow
 @needs_llvm
 def test12_passes_average_within_noise(mods, two_sensors, tmp_path):
     """16 spp in 4 passes of 4 (other seeds) is another 16-spp estimate: as far from a
@@ -241,6 +249,7 @@ def test12_passes_average_within_noise(mods, two_sensors, tmp_path):
         assert np.allclose(b.mean(), ref.mean(), rtol=0.02)
 
 
+@pytest.mark.slow
 @needs_llvm
 def test13_uneven_passes_and_progress_on_a_terminal(two_sensors, tmp_path):
     """10 spp in 4 passes takes all 10 samples; on a terminal stderr shows each pass,
@@ -257,6 +266,7 @@ def test13_uneven_passes_and_progress_on_a_terminal(two_sensors, tmp_path):
     assert "rendered 24x24 at 10 spp in 4 passes" in proc.stdout and proc.stderr == ""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra,msg", [
     (["--passes", "0"], "--passes must be at least 1, got 0"),
     (["--passes", "17"], "--passes 17 is more than the 16 samples per pixel of sensor 0"),

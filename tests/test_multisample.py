@@ -8,8 +8,7 @@ import isomitsuba
 
 
 @pytest.fixture(scope="module")
-def mods():
-    isomitsuba.set_variant("llvm_ad_rgb")
+def mods(variant):
     import drjit
     import mitsuba
     return mitsuba, drjit
@@ -269,6 +268,7 @@ def test10_validation(mods):
         mi.load_dict({"type": "multisample", "radius": 7})
 
 
+@pytest.mark.slow
 def test11_from_xml_and_the_command_line(mods, tmp_path):
     """A Mitsuba XML scene with the ``multisample`` integrator and the ``subpixel``
     sampler renders through ``isomitsuba render`` (Mitsuba's cube is a mesh of 12
@@ -307,24 +307,28 @@ def test11_from_xml_and_the_command_line(mods, tmp_path):
     assert differ.sum() <= 0.03 * covered.sum()
 
 
+@pytest.mark.slow
 def test12_benchmark_script_smoke(mods):
     """scripts/bench_multisample.py end to end at 32^2 on one object scene and the brain
-    (seconds), without writing docs; and its projection helper against a render."""
+    (seconds, a child process), without writing docs; and its projection helper against
+    a render."""
     mi, dr = mods
+    import subprocess
     import sys
     from pathlib import Path
-    repo = Path(__file__).resolve().parent.parent
-    sys.path.insert(0, str(repo / "scripts"))
-    import bench_multisample as bm
+    script = Path(__file__).resolve().parent.parent / "scripts" / "bench_multisample.py"
+    proc = subprocess.run([sys.executable, str(script), "--res", "32", "--objects", "7",
+                           "--runs", "1", "--ref-spp", "16", "--no-doc"],
+                          capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     from isomitsuba.objectscene import object_scene
-    assert bm.main(["--res", "32", "--objects", "7", "--runs", "1", "--ref-spp", "16",
-                    "--no-doc"]) == 0
+    from isomitsuba.study.scenes import project
     # The centre object (a sphere at the origin) projects to the image centre, and a
     # point 1 unit to the +x side lands right of it at the focal length's pixel scale
     scene = mi.load_dict(object_scene(1, 64, 64))
-    x, y = bm.project(mi, scene.sensors()[0], np.array([0.0, 0.0, 0.0]))
+    x, y = project(mi, scene.sensors()[0], np.array([0.0, 0.0, 0.0]))
     assert abs(x - 32) < 1e-6 and abs(y - 32) < 1e-6
-    x, y = bm.project(mi, scene.sensors()[0], np.array([1.0, 0.5, 0.0]))
+    x, y = project(mi, scene.sensors()[0], np.array([1.0, 0.5, 0.0]))
     assert x > 32 and y < 32
     assert x - 32 == pytest.approx(32 / (12 * np.tan(np.radians(20))), rel=1e-6)
 

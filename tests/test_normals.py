@@ -12,22 +12,15 @@ Normals face the lower-value side: n = -grad / |grad|.
 import numpy as np
 import pytest
 
-import isomitsuba
 from isomitsuba.data import brainsmall_path
 from isomitsuba.reference import trilinear
+from isomitsuba.study.rays import brain_rays
 
 
 @pytest.fixture(scope="module")
-def hits():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba as mi
+def hits(mi):
     from isomitsuba.shape import IsoSurface
-    rng = np.random.default_rng(2)
-    centre = np.array([63.5, 63.5, 41.5])
-    u = rng.normal(size=(3000, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = (centre + 150 * u).astype(np.float32)
-    d = (centre + rng.uniform(-35, 35, (3000, 3)) - o).astype(np.float32)
+    o, d = brain_rays(np.random.default_rng(2), 3000, spread=35)
     out = {}
     for mode in ("exact", "smooth", "grid"):
         iso = IsoSurface({"filename": brainsmall_path(), "iso": 35.5, "normals": mode})
@@ -112,10 +105,8 @@ def test03_smooth_is_smoother_than_exact(hits):
     assert spread["smooth"] < spread["exact"]
 
 
-def test04_modes_agree_on_a_linear_field():
+def test04_modes_agree_on_a_linear_field(mi):
     """On a linear field every mode is the exact gradient (up to the border)."""
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba as mi
     from isomitsuba.shape import IsoSurface
     z, y, x = np.mgrid[0:12, 0:12, 0:12].astype(np.float32)
     data = 0.3 * x - 0.5 * y + 0.8 * z

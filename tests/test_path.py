@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import isomitsuba
+from isomitsuba.study.fields import ball as ball_field
+
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def mods():
-    isomitsuba.set_variant("llvm_ad_rgb")
+def mods(variant):
     import drjit as dr
     import mitsuba as mi
     return mi, dr
@@ -55,20 +55,12 @@ def test01_native_scene_matches_mitsuba_path(mods):
     assert np.abs(got - ref).mean() < 1e-3
 
 
-def sphere_field(n, radius):
-    """Signed distance radius - |p| on n^3 nodes spanning [-1, 1]^3 (positive inside,
-    so normals, which face lower values, point outwards)."""
-    g = np.linspace(-1, 1, n, dtype=np.float64)
-    z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    return (radius - np.sqrt(x * x + y * y + z * z)).astype(np.float32)
-
-
 def iso_ball(mi, n, centre, r, bsdf, iso=0.0):
     """The iso-value ``iso`` of the sphere field of radius 0.8 on n^3 nodes, placed so
     that iso 0 is the sphere of radius ``r`` about ``centre`` (iso v: radius
     r (0.8 - v) / 0.8)."""
     # Nodes (0..n-1)^3 -> [-1, 1]^3, then scaled by r / 0.8 and moved to the centre
-    return {"type": "isosurface", "data": mi.TensorXf(sphere_field(n, 0.8)), "iso": iso,
+    return {"type": "isosurface", "data": mi.TensorXf(ball_field(n, 0.8)), "iso": iso,
             "to_world": mi.ScalarTransform4f().translate(centre).scale(r / 0.8)
             .translate(-1).scale(2 / (n - 1)), "bsdf": bsdf}
 
@@ -97,7 +89,7 @@ def test03_iso_surface_occludes_and_is_lit(mods):
     mi, dr = mods
     sc = box(mi, spp=32)
     scene_empty = mi.load_dict(sc)
-    sc["ball"] = {"type": "isosurface", "data": mi.TensorXf(sphere_field(32, 0.8)),
+    sc["ball"] = {"type": "isosurface", "data": mi.TensorXf(ball_field(32, 0.8)),
                   "iso": 0.0, "to_world": mi.ScalarTransform4f().scale(0.5).translate(-1)
                   .scale(2 / 31), "bsdf": {"type": "diffuse",
                                            "reflectance": {"type": "rgb",

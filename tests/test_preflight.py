@@ -101,6 +101,7 @@ def test02_glob_order_matches_drjit(tmp_path):
     assert pf.pick_newest([]) is None
 
 
+@pytest.mark.slow
 def test03_default_environment_finds_llvm17_or_newer():
     # As the project runs: whatever DRJIT_LIBLLVM_PATH the caller has (usually none)
     r = report(os.environ.get("DRJIT_LIBLLVM_PATH"))
@@ -109,6 +110,7 @@ def test03_default_environment_finds_llvm17_or_newer():
     assert r["version"][0] >= 17, r
 
 
+@pytest.mark.slow
 @needs_llvm15
 def test04_llvm15_via_env_refused():
     r = report(LLVM15)
@@ -121,6 +123,7 @@ def test04_llvm15_via_env_refused():
         assert needle in message, (needle, message)
 
 
+@pytest.mark.slow
 def test05_missing_env_path_refused(tmp_path):
     missing = str(tmp_path / "no" / "libLLVM.so.19.1")
     r = report(missing)
@@ -130,6 +133,7 @@ def test05_missing_env_path_refused(tmp_path):
     assert "libllvm19" in r["error"]
 
 
+@pytest.mark.slow
 def test06_fake_llvm12_refused_by_name(tmp_path):
     # Not a library at all: the version must come from the name, without loading it
     fake = tmp_path / "libLLVM-12.so.1"
@@ -140,6 +144,7 @@ def test06_fake_llvm12_refused_by_name(tmp_path):
     assert "LLVM 12" in r["error"] and str(fake) in r["error"]
 
 
+@pytest.mark.slow
 def test07_unnamed_version_probed_in_subprocess(tmp_path):
     # A file whose name tells nothing is loaded in a subprocess; one that cannot be
     # loaded is refused, with the loader's reason
@@ -150,6 +155,7 @@ def test07_unnamed_version_probed_in_subprocess(tmp_path):
     assert "cannot be loaded" in r["error"]
 
 
+@pytest.mark.slow
 def test08_probe_version():
     pf = load_preflight()
     r = report()
@@ -160,6 +166,7 @@ def test08_probe_version():
         assert version is None and "older than LLVM 16" in detail
 
 
+@pytest.mark.slow
 def test09_check_does_not_load_llvm_or_drjit():
     proc = run_py("""
         preflight.check_llvm()
@@ -172,6 +179,7 @@ def test09_check_does_not_load_llvm_or_drjit():
     assert r == {"llvm_mapped": False, "imported": []}
 
 
+@pytest.mark.slow
 @needs_llvm15
 def test10_loaded_in_process_wins():
     # Dr.Jit reuses a libLLVM that is already loaded, whatever DRJIT_LIBLLVM_PATH says
@@ -200,6 +208,7 @@ def test11_check_is_cached():
     assert len(calls) == 1
 
 
+@pytest.mark.slow
 @needs_llvm15
 def test12_set_variant_llvm15_raises_instead_of_aborting():
     proc = run_py("""
@@ -215,6 +224,7 @@ def test12_set_variant_llvm15_raises_instead_of_aborting():
     assert "mitsuba imported: False" in proc.stderr
 
 
+@pytest.mark.slow
 def test13_set_variant_scalar_skips_llvm_check(tmp_path):
     # A broken DRJIT_LIBLLVM_PATH does not concern scalar variants
     proc = run_py("""

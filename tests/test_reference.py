@@ -9,15 +9,10 @@ import pytest
 
 from isomitsuba.errors import ParameterError, VolumeDataError
 from isomitsuba.reference import first_hit, first_hit_world, gradient, trilinear
+from isomitsuba.study.fields import sample
 
 
 # ------------------------------------------------------------------ Helpers -------------
-
-def sample(fn, nx, ny, nz):
-    """Sample fn(x, y, z) at the nodes of an (nz, ny, nx) grid, in (Z, Y, X) order."""
-    z, y, x = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
-    return fn(x.astype(np.float64), y.astype(np.float64), z.astype(np.float64))
-
 
 def box_interval(o, d, shape):
     """Reference slab test: [t0, t1] of each ray inside the closed grid box (t0 > t1: miss)."""

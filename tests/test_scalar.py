@@ -54,6 +54,7 @@ def run(variant, rays):
     return json.loads(line[7:])
 
 
+@pytest.mark.slow
 def test01_scalar_matches_reference_and_llvm():
     brainsmall_path()                        # skips nothing: fails clearly if data missing
     rng = np.random.default_rng(3)
@@ -83,6 +84,7 @@ def test01_scalar_matches_reference_and_llvm():
     assert llvm["sphere_t"] == pytest.approx(107.0, abs=1e-4)
 
 
+@pytest.mark.slow
 def test02_multisample_and_subpixel_refuse_scalar_variants():
     """The wavefront-only plugins say so in scalar variants instead of failing later."""
     code = (

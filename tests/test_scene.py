@@ -23,14 +23,11 @@ why the sphere fields here are R - |x|.
 import numpy as np
 import pytest
 
-import isomitsuba
 
 # ------------------------------------------------------------------ Fixtures ------------
 
 
-@pytest.fixture(scope="module", autouse=True)
-def variant():
-    isomitsuba.set_variant("llvm_ad_rgb")
+pytestmark = pytest.mark.usefixtures("variant")
 
 
 @pytest.fixture

@@ -28,15 +28,12 @@ the surface lies on a node layer), test10 (refine convergence at a bracket end).
 import numpy as np
 import pytest
 
-import isomitsuba
+from isomitsuba.study.fields import sample
 
 # ------------------------------------------------------------------ Fixtures ------------
 
 
-@pytest.fixture(scope="module", autouse=True)
-def variant():
-    """llvm_ad_rgb for every test of this module (through the project's preflight)."""
-    isomitsuba.set_variant("llvm_ad_rgb")
+pytestmark = pytest.mark.usefixtures("variant")
 
 
 @pytest.fixture
@@ -50,25 +47,7 @@ def mods(variant):
     return mi, dr, shape
 
 
-@pytest.fixture(scope="module")
-def brain():
-    """BrainSmall (128 x 128 x 84 nodes, 8-bit), as float32 (Z, Y, X)."""
-    from isomitsuba.data import brainsmall_path
-    from isomitsuba.volume import read_volume
-    try:
-        return read_volume(brainsmall_path()).data
-    except FileNotFoundError as e:          # `make setup` installs it
-        pytest.skip(str(e))
-
-
 # ------------------------------------------------------------------ Helpers -------------
-
-def sample(fn, nx, ny, nz):
-    """fn(x, y, z) at the nodes of an (nz, ny, nx) grid, in (Z, Y, X) order, float64."""
-    z, y, x = np.meshgrid(np.arange(nz, dtype=np.float64), np.arange(ny, dtype=np.float64),
-                          np.arange(nx, dtype=np.float64), indexing="ij")
-    return fn(x, y, z)
-
 
 def f32(a):
     """Round to float32 and back: the rays the renderer really traces."""

@@ -4,20 +4,7 @@ parameters (raw dimensions / dtype / byte order, the channel of multi-channel fi
 import numpy as np
 import pytest
 
-import isomitsuba
-
-
-@pytest.fixture(scope="module")
-def mi():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba
-    return mitsuba
-
-
-def ball(n=12):
-    g = np.linspace(-1, 1, n)
-    z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    return (1 - np.sqrt(x * x + y * y + z * z)).astype(np.float32)
+from isomitsuba.study.fields import ball
 
 
 def hit_t(mi, shape):
@@ -26,7 +13,7 @@ def hit_t(mi, shape):
 
 
 def test01_raw_with_explicit_options(mi, tmp_path):
-    v = ball()
+    v = ball(12)
     path = tmp_path / "ball.bin.raw"          # the name does not give the layout
     v.astype(">f4").tofile(path)
     shape = mi.load_dict({"type": "isosurface", "filename": str(path), "iso": 0.0,
@@ -45,7 +32,7 @@ def test01_raw_with_explicit_options(mi, tmp_path):
 
 def test02_named_raw_and_nrrd_channel(mi, tmp_path):
     nrrd = pytest.importorskip("nrrd")
-    v = ball()
+    v = ball(12)
     named = tmp_path / "ball_12x12x12_float32.raw"
     v.tofile(named)
     t_named = hit_t(mi, mi.load_dict({"type": "isosurface", "filename": str(named),

@@ -2,10 +2,10 @@
 
 Float32 renderer against the float64 reference (:mod:`isomitsuba.reference`), on single
 cells (``cell.intersect_cells``) and small grids (``shape.IsoSurface``). The case
-generators and the scoring are those of ``scripts/robustness_report.py`` (imported
-below), which measures the same families with more cases and writes the failure rates
-of every method into ``docs/robustness.md``; the definitions (exact, within rounding,
-pinhole, skipped, off surface, clear crossing) are in that script's docstring.
+generators and the scoring are those of :mod:`isomitsuba.study.cases`, which
+``scripts/robustness_report.py`` runs with more cases to write the failure rates of
+every method into ``docs/robustness.md``; the definitions (exact, within rounding,
+pinhole, skipped, off surface, clear crossing) are in that module's docstring.
 
 What is asserted follows what each method and traversal claims:
 
@@ -40,7 +40,6 @@ Grid space: node (i, j, k) = data[k, j, i] at the point (i, j, k); directions an
 """
 
 import ast
-import importlib.util
 import json
 import subprocess
 import sys
@@ -50,22 +49,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import isomitsuba
 from isomitsuba.cell import METHODS
+from isomitsuba.study import cases as R
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _load_report():
-    """scripts/robustness_report.py as a module (it is a script, not a package)."""
-    spec = importlib.util.spec_from_file_location(
-        "robustness_report", REPO / "scripts" / "robustness_report.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-R = _load_report()
 f32 = R.f32
 
 EXACT = [m for m, cls in METHODS.items() if cls.exact]
@@ -83,10 +72,7 @@ CELL_BUGS = {
 # ------------------------------------------------------------------ Fixtures ------------
 
 
-@pytest.fixture(scope="module", autouse=True)
-def variant():
-    """llvm_ad_rgb for every test of this module (through the project's preflight)."""
-    isomitsuba.set_variant("llvm_ad_rgb")
+pytestmark = pytest.mark.usefixtures("variant")
 
 
 @pytest.fixture
@@ -505,6 +491,7 @@ def degenerate_outcomes(variant):
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test13_degenerate_rays_never_hang_nor_nan(degenerate_outcomes):
     """Zero, NaN and inf directions, NaN and inf origins, -0 and denormal components,
     for every traversal and method: the call returns (child process, timeout), t is
@@ -530,6 +517,7 @@ def _zero_direction_params():
             yield pytest.param(tr, m, id=f"{tr}-{m}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("traversal,method", list(_zero_direction_params()))
 def test14_zero_direction_defined_outcome(degenerate_outcomes, traversal, method):
     """Documented outcome of a zero direction vector: a miss (t = inf), except from a
@@ -563,6 +551,7 @@ MARCH_HANG = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif("march" not in traversals(), reason="no 'march' traversal")
 def test15_march_never_hangs_on_long_grids():
     """Minimal reproduction: nodes (2, 2, 40000), zeros except the last layer (1), iso

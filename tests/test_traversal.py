@@ -10,23 +10,16 @@ the same sign at both ends of every step)."""
 import numpy as np
 import pytest
 
-import isomitsuba
+from isomitsuba.study.rays import brain_rays
 from isomitsuba.data import brainsmall_path
 from isomitsuba.errors import ParameterError
 from isomitsuba.reference import trilinear
 
 
 @pytest.fixture(scope="module")
-def setup():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba as mi
+def setup(mi):
     from isomitsuba.shape import IsoSurface
-    rng = np.random.default_rng(4)
-    centre = np.array([63.5, 63.5, 41.5])
-    u = rng.normal(size=(5000, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = (centre + 150 * u).astype(np.float32)
-    d = (centre + rng.uniform(-50, 50, (5000, 3)) - o).astype(np.float32)
+    o, d = brain_rays(np.random.default_rng(4), 5000, spread=50)
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
 
     def trace(**kw):
@@ -98,13 +91,11 @@ def test04_validation(setup, kw, pattern):
         trace(**kw)
 
 
-def test05_rays_start_in_the_empty_part_of_the_grid():
+def test05_rays_start_in_the_empty_part_of_the_grid(mi):
     """Rays are clipped to the box of the bricks that may hold the surface: a ball in
     one corner of a larger grid, rays starting inside the grid's empty part (outside
     that box) and pointing in all directions, every traversal against the float64
     reference, and fewer loop steps than the whole grid would take."""
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba as mi
     from isomitsuba.reference import first_hit
     from isomitsuba.shape import IsoSurface
     n = 40

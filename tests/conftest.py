@@ -1,0 +1,56 @@
+"""Shared fixtures of the test suite.
+
+- ``variant``: sets ``llvm_ad_rgb`` through :func:`isomitsuba.set_variant` (which checks
+  the libLLVM first) for the tests that ask for it; ``mi`` and ``dr`` are the Mitsuba
+  and Dr.Jit modules with that variant set. Modules whose every test needs the variant
+  say ``pytestmark = pytest.mark.usefixtures("variant")``.
+- ``brain``: the BrainSmall samples, float32 (Z, Y, X); skips where the data set is
+  missing (``make setup`` installs it).
+
+Shared fields and rays are importable functions, not fixtures, because tests call them
+with arguments: :func:`isomitsuba.study.fields.sample` (a function on the nodes),
+:func:`~isomitsuba.study.fields.ball` (``radius - |p|`` on ``[-1, 1]^3``), Marschner-Lobb
+(:func:`~isomitsuba.study.fields.ml_volume`), :func:`isomitsuba.study.rays.brain_rays`.
+
+Tests that start subprocesses or run a whole script or render end to end carry
+``@pytest.mark.slow``: ``make test-quick`` (``pytest -m "not slow"``) leaves them out,
+``make test`` runs everything.
+"""
+
+import pytest
+
+import isomitsuba
+
+VARIANT = "llvm_ad_rgb"
+
+
+@pytest.fixture(scope="module")
+def variant():
+    """The variant of the in-process tests, set once per module."""
+    isomitsuba.set_variant(VARIANT)
+    return VARIANT
+
+
+@pytest.fixture(scope="module")
+def mi(variant):
+    """The ``mitsuba`` module with :data:`VARIANT` set."""
+    import mitsuba
+    return mitsuba
+
+
+@pytest.fixture(scope="module")
+def dr(variant):
+    """The ``drjit`` module (with :data:`VARIANT` set)."""
+    import drjit
+    return drjit
+
+
+@pytest.fixture(scope="module")
+def brain():
+    """BrainSmall (128 x 128 x 84 nodes, 8-bit), as float32 (Z, Y, X)."""
+    from isomitsuba.data import brainsmall_path
+    from isomitsuba.volume import read_volume
+    try:
+        return read_volume(brainsmall_path()).data
+    except FileNotFoundError as e:          # `make setup` installs it
+        pytest.skip(str(e))
