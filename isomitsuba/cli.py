@@ -13,9 +13,15 @@ Subcommands:
     weighted by samples; on a terminal, a progress line on stderr shows the pass,
     elapsed time and ETA.
 
-``info VOLUME``
-    Dimensions, spacing, value range and a text histogram of a volume file, with
-    suggested iso-values and how each was computed.
+``render VOLUME -o out.exr [--iso V] [--view VIEW] [--size N] [--save-scene S.xml]``
+    A volume file (any readable format) instead of a scene: a scene is built around it
+    (``isomitsuba.autoscene.volume_scene``: camera framing the iso-surface, a light
+    rig); ``--save-scene`` writes its XML, which renders the same image bit for bit.
+
+``info VOLUME [--channel N] [--dims X,Y,Z] [--dtype T] [--byteorder B] [--spacing S]``
+    Dimensions, geometry (origin, affine, orientation code, bounds), value range and a
+    text histogram of a volume file, with suggested iso-values and how each was found.
+    The reader options are the isosurface shape's parameters of the same names.
 
 Bad input (missing files, bad parameters, scene errors) prints one
 ``isomitsuba: error: ...`` message on stderr and exits with status 2; ``--debug``
@@ -39,9 +45,7 @@ PROG = "isomitsuba"
 DEFAULT_VARIANT = "llvm_ad_rgb"
 EXIT_USAGE = 2
 HIST_BINS = 16        # bins of the printed histogram
-OTSU_BINS = 256       # bins of the histogram the thresholds are computed on
 BAR_WIDTH = 40        # characters of the longest histogram bar
-VALLEY_SMOOTHING = 9  # box-filter width, in bins, before looking for valleys
 
 
 class CLIError(Exception):
@@ -168,16 +172,78 @@ def _write(bitmap, out_exr: Path, out_png: Path):
                 srgb_gamma=True).write(str(out_png))
 
 
+# Reader options: CLI flag name = read_volume / isosurface parameter name
+READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing")
+# Options of `render VOLUME` that an XML scene sets itself
+VOLUME_FLAGS = ("iso", "view", "size", "save_scene", "integrator", "method", "normals",
+                "traversal") + READER_FLAGS
+
+
+def cli_spelling(message: str) -> str:
+    """A reader's message with its options spelled as CLI flags (``channel=0..19`` ->
+    ``--channel 0..19``): the readers name options as Python / XML spell them."""
+    names = "|".join(READER_FLAGS)
+    message = re.sub(r"^(?:isosurface: )?(" + names + r") ", r"--\1 ", message)
+    return re.sub(r"\b(" + names + r")=", r"--\1 ", message)
+
+
+def _reader_options(args) -> dict:
+    """The reader options given on the command line, as isosurface parameters."""
+    return {name: getattr(args, name) for name in READER_FLAGS
+            if getattr(args, name, None) is not None}
+
+
+def _is_scene(path: Path) -> bool:
+    return path.suffix.lower() == ".xml"
+
+
+def _load_volume_scene(args, params):
+    """``render VOLUME``: the scene of :func:`isomitsuba.autoscene.volume_scene`
+    (and its XML with ``--save-scene``)."""
+    import mitsuba as mi
+
+    from .autoscene import volume_scene
+    from .scenexml import to_xml
+    if args.define:
+        raise CLIError("-D sets parameters of an XML scene; for a volume file use the "
+                       "options (--iso, --view, --size, --spp, --method, ...)")
+    scene_dict = volume_scene(
+        args.scene, iso=args.iso, view=args.view, size=args.size,
+        spp=args.spp if args.spp is not None else 4, integrator=args.integrator,
+        method=args.method, normals=args.normals, traversal=args.traversal,
+        **_reader_options(args))
+    iso = scene_dict["volume"]["iso"]
+    print(f"{PROG}: {args.scene}: iso {iso:g}, view {args.view}")
+    if args.save_scene:
+        save = Path(args.save_scene)
+        save.parent.mkdir(parents=True, exist_ok=True)
+        save.write_text(to_xml(scene_dict))
+        print(f"{PROG}: wrote {save} (renders the same image: {PROG} render {save} -o ...)")
+    return mi.load_dict(scene_dict)
+
+
 def _render(args) -> int:
     scene_path = Path(args.scene)
-    if not scene_path.is_file():
-        raise CLIError(f"scene file not found: {scene_path}")
+    volume_mode = not _is_scene(scene_path)
+    if not volume_mode:
+        given = [f"--{name.replace('_', '-')}" for name in VOLUME_FLAGS
+                 if getattr(args, name) not in (None, False, DEFAULTS.get(name))]
+        if given:
+            raise CLIError(f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to "
+                           f"a volume file, not to an XML scene (set scene parameters "
+                           f"with -D KEY=VALUE)")
+        if not scene_path.is_file():
+            raise CLIError(f"scene file not found: {scene_path}")
     out_exr = Path(args.output)
     if out_exr.suffix.lower() != ".exr":
         raise CLIError(f"output must be an .exr file, got {out_exr}")
     if args.passes < 1:
         raise CLIError(f"--passes must be at least 1, got {args.passes}")
-    params = _parse_defines(args.define, args.spp)
+    if args.save_scene and not str(args.save_scene).lower().endswith(".xml"):
+        raise CLIError(f"--save-scene must name an .xml file, got {args.save_scene}")
+    params = {} if volume_mode else _parse_defines(args.define, args.spp)
+    if volume_mode and args.spp is not None and args.spp < 1:
+        raise CLIError(f"--spp must be at least 1, got {args.spp}")
 
     import mitsuba as mi
 
@@ -190,7 +256,13 @@ def _render(args) -> int:
 
     # ---------------- Load
     t0 = time.perf_counter()
-    scene = mi.load_file(str(scene_path), **params)
+    try:
+        scene = (_load_volume_scene(args, params) if volume_mode
+                 else mi.load_file(str(scene_path), **params))
+    except (OSError, ValueError) as e:
+        if not volume_mode:
+            raise
+        raise CLIError(cli_spelling(str(e))) from e
     t_load = time.perf_counter() - t0
 
     # ---------------- Check the sensors and passes before rendering any
@@ -237,64 +309,36 @@ def _render(args) -> int:
 
 
 # ------------------------------------------------------------------ info
-def otsu(counts: np.ndarray, centres: np.ndarray) -> int:
-    """Otsu's threshold on a histogram: the bin index k such that splitting into bins
-    ``[0, k]`` and ``[k+1, n)`` maximises the between-class variance."""
-    w0 = np.cumsum(counts)[:-1].astype(np.float64)
-    s0 = np.cumsum(counts * centres)[:-1]
-    total, mean_sum = counts.sum(), (counts * centres).sum()
-    w1 = total - w0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        between = w0 * w1 * (s0 / w0 - (mean_sum - s0) / w1) ** 2
-    return int(np.nanargmax(np.where((w0 > 0) & (w1 > 0), between, np.nan)))
-
-
-def otsu3(counts: np.ndarray, centres: np.ndarray) -> tuple[int, int]:
-    """Three-class Otsu: bin indices k1 < k2 splitting ``[0, k1]``, ``(k1, k2]``,
-    ``(k2, n)`` so that the between-class variance is largest (exhaustive search)."""
-    c = np.concatenate([[0], np.cumsum(counts)]).astype(np.float64)
-    s = np.concatenate([[0], np.cumsum(counts * centres)])
-    n, mean = len(counts), s[-1] / c[-1]
-
-    def term(a, b):  # w (m - mean)^2 of bins [a, b), as arrays
-        w, m = c[b] - c[a], s[b] - s[a]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(w > 0, (m - w * mean) ** 2 / w, 0.0)
-
-    k1, k2 = np.meshgrid(np.arange(1, n), np.arange(1, n), indexing="ij")
-    between = term(0, k1) + term(k1, k2) + term(k2, n)
-    between[k2 <= k1] = -np.inf
-    i, j = np.unravel_index(np.argmax(between), between.shape)
-    return int(k1[i, j]) - 1, int(k2[i, j]) - 1
-
-
-def valleys(counts: np.ndarray, width: int = VALLEY_SMOOTHING, keep: int = 2) -> list[int]:
-    """Bin indices of the ``keep`` most prominent local minima of the histogram smoothed
-    by a ``width``-bin box filter, deepest first.
-
-    A minimum's prominence is the usual one (as for peaks, upside down): walk left and
-    right until the curve drops below the minimum (or ends), take the highest value met
-    on each side, and the lower of those two, minus the minimum.
-    """
-    smooth = np.convolve(counts, np.ones(width) / width, mode="same")
-    n, found = len(smooth), []
-    for k in range(width, n - width):       # the box filter distorts the ends
-        if not (smooth[k] < smooth[k - 1] and smooth[k] <= smooth[k + 1]):
-            continue
-        lower = np.flatnonzero(smooth < smooth[k])
-        left_end = lower[lower < k].max(initial=-1)
-        right_end = lower[lower > k].min(initial=n)
-        rise = min(smooth[left_end + 1:k].max(), smooth[k + 1:right_end].max()) - smooth[k]
-        found.append((rise, k))
-    return [k for _, k in sorted(found, reverse=True)[:keep]]
+def _print_geometry(volume) -> None:
+    """Origin, axes (the grid -> object affine), orientation code and bounds."""
+    m = volume.grid_to_object()
+    frame = ("RAS+ mm (x right, y anterior, z superior)" if volume.frame == "RAS"
+             else "the file's own units (no anatomical frame)")
+    print(f"  frame       {frame}")
+    print("  origin      " + ", ".join(f"{v:g}" for v in m[:3, 3])
+          + " (node 0, 0, 0)")
+    print("  affine      grid (i, j, k) -> world; columns: steps along X, Y, Z; last: origin")
+    for row in m[:3]:
+        print("              [" + "  ".join(f"{v:10.5g}" for v in row) + "]")
+    if volume.orientation is not None:
+        print(f"  orientation {volume.orientation} (the direction grid X, Y, Z point to)")
+    lo, hi = volume.bounds()
+    print("  bounds      " + " .. ".join(", ".join(f"{v:g}" for v in corner)
+                                          for corner in (lo, hi)) + " (world X, Y, Z)")
 
 
 def _info(args) -> int:
     from .data import resolve_data_file
-    from .volume import read_volume
+    from .isovalues import OTSU_BINS, suggest
+    from .volume.params import load_volume
 
     path = Path(args.volume)
-    volume = read_volume(path if path.exists() else resolve_data_file(str(path)))
+    try:
+        volume = load_volume({"filename": str(path if path.exists()
+                                               else resolve_data_file(str(path))),
+                              **_reader_options(args)})
+    except ValueError as e:
+        raise CLIError(cli_spelling(str(e))) from e
     data = volume.data
     lo, hi = volume.value_range
     nx, ny, nz = volume.shape_xyz
@@ -305,7 +349,8 @@ def _info(args) -> int:
           f"node-centred")
     print(f"  spacing     {sx:g}, {sy:g}, {sz:g} (X, Y, Z); extent "
           + " x ".join(f"{e:g}" for e in volume.extent))
-    print(f"  values      min {lo:g}, max {hi:g}, mean {data.mean():g}")
+    _print_geometry(volume)
+    print(f"  values      min {lo:g}, max {hi:g}, mean {data.mean():g} (as float32)")
     if lo == hi:
         print("  constant volume: no iso-surface")
         return 0
@@ -319,61 +364,100 @@ def _info(args) -> int:
         print(f"    {a:10.4g} .. {b:<10.4g} {count:>10d} {100 * count / data.size:5.1f}%  {bar}")
 
     # ---------------- Suggested iso-values
-    counts, edges = np.histogram(data, bins=OTSU_BINS, range=(lo, hi))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    k = otsu(counts, centres)
-    k1, k2 = otsu3(counts, centres)
-    print(f"  suggested iso-values (computed on a {OTSU_BINS}-bin histogram; a threshold is "
-          f"the upper edge of its bin):")
-    print(f"    {edges[k + 1]:<10.4g} Otsu: best split into two classes "
-          f"(e.g. background / object)")
-    print(f"    {edges[k1 + 1]:<10.4g} {edges[k2 + 1]:<10.4g} three-class Otsu: best split "
-          f"into three classes")
-    for v in valleys(counts):
-        print(f"    {edges[v + 1]:<10.4g} histogram valley: a prominent local minimum of the "
-              f"histogram smoothed over {VALLEY_SMOOTHING} bins")
-    print("  These are statistics of the values, not of the anatomy: check by rendering, "
-          "e.g. -D iso=VALUE.")
+    print(f"  suggested iso-values (the first is what `render VOLUME` uses without --iso; "
+          f"thresholds of a {OTSU_BINS}-bin histogram, moved midway between the samples "
+          f"around them):")
+    for s in suggest(data):
+        print(f"    {s.value:<10.6g} {s.how}")
+    print(f"  These are statistics of the values, not of the anatomy: check by rendering, "
+          f"e.g. {PROG} render {path} --iso VALUE -o out.exr")
     return 0
 
 
 # ------------------------------------------------------------------ main
+def _add_reader_options(parser) -> None:
+    """The reader options, shared by ``render VOLUME`` and ``info`` (same names as the
+    isosurface shape's parameters and ``read_volume``'s options)."""
+    group = parser.add_argument_group(
+        "reading the volume", "how to read files that do not say (docs/volumes.md)")
+    group.add_argument("--channel", type=int, metavar="N",
+                       help="NRRD / NIfTI files with several channels: the one to read")
+    group.add_argument("--dims", metavar="X,Y,Z",
+                       help="raw files: samples along X, Y, Z (when the name does not say)")
+    group.add_argument("--dtype", metavar="NAME",
+                       help="raw files: sample type (uint8, int16, float32, ...)")
+    group.add_argument("--byteorder", metavar="ORDER",
+                       help="raw files: little (default) or big")
+    group.add_argument("--spacing", metavar="S|X,Y,Z",
+                       help="node spacing, replacing the file's (the axes keep their "
+                            "directions)")
+
+
+# Defaults of the volume options (an XML scene refuses them only when changed)
+DEFAULTS = {"view": "iso", "size": 512, "integrator": "isodirect"}
+
+
 def _parser() -> argparse.ArgumentParser:
+    from .autoscene import INTEGRATORS, VIEWS
     parser = argparse.ArgumentParser(
         prog=PROG, description="Ray cast iso-surfaces of volume grids with Mitsuba 3.")
     parser.add_argument("--debug", action="store_true",
                         help="show full tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    render = sub.add_parser("render", help="render a Mitsuba XML scene to EXR + PNG",
-                            description="Render a Mitsuba XML scene to an EXR and a PNG "
-                                        "preview (same stem).")
-    render.add_argument("scene", help="Mitsuba 3 XML scene file")
+    render = sub.add_parser(
+        "render", help="render a volume file or a Mitsuba XML scene to EXR + PNG",
+        description="Render a volume file (a scene is built around it: camera, lights) "
+                    "or a Mitsuba XML scene to an EXR and a PNG preview (same stem).")
+    render.add_argument("scene", metavar="VOLUME|SCENE.xml",
+                        help="a volume file (any format `info` reads, a DICOM folder, or "
+                             "a data-set name such as brainsmall.den) or a Mitsuba 3 XML "
+                             "scene")
     render.add_argument("-o", "--output", required=True, metavar="OUT.exr",
                         help="output EXR; the PNG preview goes beside it")
     render.add_argument("-m", "--variant", default=DEFAULT_VARIANT,
                         help=f"Mitsuba variant (default: {DEFAULT_VARIANT})")
     render.add_argument("-D", dest="define", action="append", metavar="KEY=VALUE",
-                        help="scene parameter, as $KEY in the XML (repeatable)")
+                        help="XML scenes: scene parameter, as $KEY in the XML (repeatable)")
     render.add_argument("-s", "--sensor", default="0", metavar="INDEX[,INDEX...]|all",
                         help="sensor(s) to render, by index in scene order (default 0); "
                              "several write OUT_<index>.exr")
     render.add_argument("--spp", type=int, metavar="N",
-                        help="samples per pixel: same as -D spp=N (the scene must use $spp)")
+                        help="samples per pixel (volumes: default 4; XML scenes: same as "
+                             "-D spp=N, the scene must use $spp)")
     render.add_argument("--passes", type=int, default=1, metavar="K",
                         help="render each sensor in K passes of about N/K samples with "
                              "different seeds and write their mean; progress on a terminal "
                              "(default 1)")
+    volume = render.add_argument_group("volume files", "the scene built around a volume")
+    volume.add_argument("--iso", type=float, metavar="V",
+                        help="iso-value (default: the first value `info` suggests)")
+    volume.add_argument("--view", default=DEFAULTS["view"], choices=tuple(VIEWS),
+                        help="camera side, in the volume's world frame (RAS+ for medical "
+                             "files: front = anterior); default iso")
+    volume.add_argument("--size", type=int, default=DEFAULTS["size"], metavar="PIXELS",
+                        help="image width and height (default 512)")
+    volume.add_argument("--integrator", default=DEFAULTS["integrator"],
+                        choices=INTEGRATORS, help="default isodirect")
+    volume.add_argument("--method", help="intersection method (isosurface's `method`)")
+    volume.add_argument("--normals", help="normal estimator (isosurface's `normals`)")
+    volume.add_argument("--traversal", help="traversal (isosurface's `traversal`)")
+    volume.add_argument("--save-scene", metavar="SCENE.xml",
+                        help="also write the scene as XML; rendering it gives the same "
+                             "image, bit for bit")
+    _add_reader_options(render)
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=argparse.SUPPRESS)
     render.set_defaults(func=_render)
 
     info = sub.add_parser("info", help="describe a volume file and suggest iso-values",
-                          description="Dimensions, spacing, value range, histogram and "
-                                      "suggested iso-values of a volume file.")
-    info.add_argument("volume", help="volume file (.den, .vol, .npy, .nrrd, .nii, .raw) or "
-                      "DICOM folder, or a data-set name "
-                                     "such as brainsmall.den")
+                          description="Dimensions, geometry (origin, axes, orientation, "
+                                      "bounds), value range, histogram and suggested "
+                                      "iso-values of a volume file.")
+    info.add_argument("volume", help="volume file (any format of docs/volumes.md) or "
+                                     "DICOM folder, or a data-set name such as "
+                                     "brainsmall.den")
+    _add_reader_options(info)
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)

@@ -11,10 +11,10 @@ directly (no triangle mesh in between).
      - string
      - Volume file (``.den``, ``.vol``, ``.npy``); relative paths are resolved like any
        Mitsuba file. Exactly one of ``filename`` and ``data`` is required.
-   * - dimensions, dtype, byteorder
+   * - dims, dtype, byteorder
      - string
      - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
-       ``"X,Y,Z"`` samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
+       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
        ...) and ``"<"`` / ``">"``. (Default: from the file name)
    * - channel
      - integer
@@ -116,18 +116,16 @@ from .cell import METHODS, NORMALS, make_method
 from .cell.cubic import cubic_coefficients, eval_cubic
 from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradients,
                            virtual_voxel_gradient)
-from .data import resolve_data_file
 from .errors import ParameterError, check_choice
 from .traversal.dda import CORNERS, BrickLevel, GridBuffers, Hit, first_cell, gather
 from .traversal.macrocell import brick_minmax, empty_distance, occupied_box
 from .traversal.march import first_segment, place_hit
-from .volume import Volume, read_volume
+from .volume import Volume
+from .volume.params import READER_PARAMETERS, get as _get, load_volume
 
 TRAVERSALS = ("macrocell", "dda", "octree", "nested", "march")
 # Parameters of the intersection methods, accepted where the chosen method has them
 METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
-# Options of the file readers (docs/volumes.md), passed on where the format takes them
-READER_PARAMETERS = ("dimensions", "dtype", "byteorder", "channel")
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
               "brick", "depth", "factors", "step", "to_world") + METHOD_PARAMETERS + \
     READER_PARAMETERS
@@ -169,13 +167,6 @@ def _pyramid_sizes(traversal, depth, factors) -> tuple:
     return ()
 
 
-def _get(props, name, default=None):
-    """Read one property from a ``mi.Properties`` or a plain dict."""
-    if isinstance(props, dict):
-        return props.get(name, default)
-    return props[name] if name in props else default
-
-
 def _check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
     keys = props.keys()
@@ -187,28 +178,6 @@ def _check_unknown(props):
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
             f'{", ".join(PARAMETERS)} and a nested <bsdf>')
-
-
-def _load_volume(props, spacing) -> Volume:
-    filename, data = _get(props, "filename"), _get(props, "data")
-    if (filename is None) == (data is None):
-        raise ParameterError('isosurface: give exactly one of "filename" and "data"')
-    if filename is not None:
-        dims = _get(props, "dimensions")
-        if dims is not None:
-            try:
-                dims = tuple(int(v) for v in str(dims).replace("x", ",").split(","))
-            except ValueError:
-                dims = ()
-            if len(dims) != 3:
-                raise ParameterError(f'isosurface: dimensions must be "X,Y,Z" (or '
-                                     f'"XxYxZ"), got "{_get(props, "dimensions")}"')
-        channel = _get(props, "channel")
-        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
-                           shape_xyz=dims, dtype=_get(props, "dtype"),
-                           byteorder=_get(props, "byteorder"),
-                           channel=None if channel is None else int(channel))
-    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
 
 
 def _buffer(array: np.ndarray):
@@ -229,10 +198,7 @@ class IsoSurface:
 
     def __init__(self, props):
         _check_unknown(props)
-        spacing = _get(props, "spacing")
-        if spacing is not None:
-            spacing = np.array(spacing, dtype=np.float64).reshape(-1)
-        self.volume = _load_volume(props, spacing)
+        self.volume = load_volume(props)
         self.method = check_choice("method", str(_get(props, "method", "marmitt")), METHODS)
         # Sub-parameters of the other methods are accepted and ignored, so that one scene
         # template can expose all of them (e.g. scenes/brain.xml); typos still fail

@@ -111,7 +111,7 @@ def test07_info_missing_file(tmp_path):
 
 def test08_otsu_two_peaks():
     """Otsu's threshold splits two well-separated peaks between them."""
-    from isomitsuba.cli import otsu, otsu3, valleys
+    from isomitsuba.isovalues import otsu, otsu3, valleys
     centres = np.arange(100, dtype=np.float64)
     counts = (np.exp(-0.5 * ((centres - 20) / 3) ** 2) * 1000
               + np.exp(-0.5 * ((centres - 70) / 3) ** 2) * 500).astype(np.int64)

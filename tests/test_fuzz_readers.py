@@ -99,7 +99,7 @@ def build_targets(workdir: str | os.PathLike) -> dict[str, Target]:
     t["raw"] = Target("raw", _bytes_of(lambda p: write_raw(p, data.astype("<u2")), ".raw",
                                        workdir), 0, "f_5x4x3_uint16.raw")
     t["raw-explicit"] = Target("raw-explicit", t["raw"].seed, 0, "f.bin",
-                               options=dict(shape_xyz=(5, 4, 3), dtype="int16",
+                               options=dict(dims=(5, 4, 3), dtype="int16",
                                             byteorder=">"))
     try:
         import nrrd

@@ -30,15 +30,15 @@ def test01_raw_with_explicit_options(mi, tmp_path):
     path = tmp_path / "ball.bin.raw"          # the name does not give the layout
     v.astype(">f4").tofile(path)
     shape = mi.load_dict({"type": "isosurface", "filename": str(path), "iso": 0.0,
-                          "dimensions": "12,12,12", "dtype": "float32",
+                          "dims": "12,12,12", "dtype": "float32",
                           "byteorder": ">"})
     ref = mi.load_dict({"type": "isosurface", "data": mi.TensorXf(v), "iso": 0.0})
     assert hit_t(mi, shape) == pytest.approx(hit_t(mi, ref), abs=1e-6)
     # "XxYxZ" works too; without the options the reader says what it needs
     mi.load_dict({"type": "isosurface", "filename": str(path), "iso": 0.0,
-                  "dimensions": "12x12x12", "dtype": "float32", "byteorder": ">"})
-    with pytest.raises(RuntimeError, match=r"dimensions must be"):
-        mi.load_dict({"type": "isosurface", "filename": str(path), "dimensions": "12,12"})
+                  "dims": "12x12x12", "dtype": "float32", "byteorder": ">"})
+    with pytest.raises(RuntimeError, match=r"dims must be integers X,Y,Z"):
+        mi.load_dict({"type": "isosurface", "filename": str(path), "dims": "12,12"})
     with pytest.raises(RuntimeError, match=r"ball\.bin\.raw"):
         mi.load_dict({"type": "isosurface", "filename": str(path)})
 

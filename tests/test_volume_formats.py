@@ -155,14 +155,14 @@ def test07_raw_named(tmp_path, dtype):
 def test08_raw_explicit(tmp_path):
     path = tmp_path / "scan.bin"
     write_raw(path, ramp(dtype=np.uint16), byteorder=">")
-    v = read_volume(path, shape_xyz=(6, 5, 4), dtype="uint16", byteorder="big",
+    v = read_volume(path, dims=(6, 5, 4), dtype="uint16", byteorder="big",
                     spacing=(0.5, 0.5, 2), origin=(1, 2, 3))
     np.testing.assert_array_equal(v.data, ramp())
     assert v.spacing == (0.5, 0.5, 2.0) and v.origin == (1.0, 2.0, 3.0)
     # Explicit parameters win over the name
     named = tmp_path / "x_4x5x6_uint8.raw"
     write_raw(named, ramp(dtype=np.uint16))
-    v = read_raw(named, shape_xyz=(6, 5, 4), dtype=np.uint16)
+    v = read_raw(named, dims=(6, 5, 4), dtype=np.uint16)
     np.testing.assert_array_equal(v.data, ramp())
 
 
@@ -170,15 +170,15 @@ def test09_raw_unnamed_needs_parameters(tmp_path):
     path = tmp_path / "scan.raw"
     path.write_bytes(bytes(120))
     with pytest.raises(VolumeFormatError, match=r"scan\.raw: a raw file carries no header, "
-                                                r"and shape_xyz and dtype could not be taken "
+                                                r"and dims and dtype could not be taken "
                                                 r"from its name: name the file "
-                                                r"name_WxHxD_dtype\.raw .* or pass "
-                                                r"shape_xyz=\(W, H, D\) and dtype="):
+                                                r"name_WxHxD_dtype\.raw .* or give the options "
+                                                r"dims=W,H,D and dtype="):
         read_volume(path)
     with pytest.raises(VolumeFormatError, match=r"and dtype could not be taken"):
-        read_volume(path, shape_xyz=(6, 5, 4))
+        read_volume(path, dims=(6, 5, 4))
     with pytest.raises(VolumeFormatError, match=r"unsupported raw dtype complex64"):
-        read_volume(path, shape_xyz=(6, 5, 4), dtype="complex64")
+        read_volume(path, dims=(6, 5, 4), dtype="complex64")
 
 
 def test10_raw_size_mismatch(tmp_path):
@@ -604,10 +604,10 @@ def test32_registry_sniffs_content(tmp_path):
 def test33_registry_options(tmp_path):
     path = tmp_path / "a.nrrd"
     nrrd.write(str(path), ramp(), {}, index_order="C")
-    with pytest.raises(VolumeFormatError, match=r"option\(s\) dtype, shape_xyz do not apply "
-                                                r"to NRRD files \(dtype: raw only; shape_xyz: "
+    with pytest.raises(VolumeFormatError, match=r"option\(s\) dims, dtype do not apply "
+                                                r"to NRRD files \(dims: raw only; dtype: "
                                                 r"raw only\)"):
-        read_volume(path, shape_xyz=(6, 5, 4), dtype="int16")
+        read_volume(path, dims=(6, 5, 4), dtype="int16")
     with pytest.raises(VolumeFormatError, match=r"unknown read_volume option\(s\) colour; "
                                                 r"valid: spacing, origin, byteorder, channel"):
         read_volume(path, colour=1)

@@ -294,7 +294,7 @@ def read_dicom(path: str | os.PathLike) -> Volume:
                 f"(rows, columns) = {(first.rows, first.columns)}")
         data[k] = pixels.astype(np.float64) * s.slope + s.intercept
         s.dataset = None  # free as we go
-    return make_volume(path, data, to_object=to_object)
+    return make_volume(path, data, to_object=to_object, frame="RAS")
 
 
 def write_dicom_series(directory: str | os.PathLike, data, *, spacing=(1.0, 1.0, 1.0),

@@ -167,7 +167,7 @@ def read_nifti(path: str | os.PathLike, *, channel: int | None = None) -> Volume
         except (HeaderDataError, ValueError, OSError, EOFError, OverflowError) as e:
             raise VolumeFormatError(f"{path}: unreadable NIfTI data: {e}") from e
     # (i, j, k) = (x, y, z) -> tensor order (Z, Y, X)
-    return make_volume(path, array.transpose(2, 1, 0), to_object=affine)
+    return make_volume(path, array.transpose(2, 1, 0), to_object=affine, frame="RAS")
 
 
 def write_nifti(path: str | os.PathLike, volume: Volume) -> None:

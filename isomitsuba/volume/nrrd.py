@@ -295,7 +295,9 @@ def read_nrrd(path: str | os.PathLike, *, channel: int | None = None) -> Volume:
     if dim == 4:
         data = np.take(data, entry, axis=dim - 1 - axis)
     assert data.shape == shape_xyz[::-1]
-    return make_volume(path, data, to_object=to_object)
+    patient = (header.get("space directions") is not None
+               and str(header.get("space", "")).lower() in _TO_RAS)
+    return make_volume(path, data, to_object=to_object, frame="RAS" if patient else None)
 
 
 def _read_samples(path, src, src_size, encoding, dtype, count, n_bytes, byte_skip):

@@ -30,7 +30,7 @@ _BYTEORDERS = {"<": "<", "little": "<", ">": ">", "big": ">", "=": "=", "native"
 NAME_PATTERN = re.compile(
     r"_(\d+)x(\d+)x(\d+)_(" + "|".join(DTYPES) + r")\.raw$", re.IGNORECASE)
 _HOW = ("name the file name_WxHxD_dtype.raw (e.g. head_256x256x128_uint8.raw; dtype "
-        "one of " + ", ".join(DTYPES) + ") or pass shape_xyz=(W, H, D) and dtype=...")
+        "one of " + ", ".join(DTYPES) + ") or give the options dims=W,H,D and dtype=NAME")
 
 
 def parse_name(path: str | os.PathLike) -> tuple[tuple[int, int, int], np.dtype] | None:
@@ -56,13 +56,13 @@ def _dtype(path, dtype) -> np.dtype:
     return dt
 
 
-def read_raw(path: str | os.PathLike, shape_xyz=None, dtype=None, byteorder: str = "<",
+def read_raw(path: str | os.PathLike, dims=None, dtype=None, byteorder: str = "<",
              *, spacing=None, origin=None) -> Volume:
     """Read a headerless raw volume (x fastest) into a :class:`Volume`.
 
     Parameters
     ----------
-    shape_xyz : (W, H, D), optional
+    dims : (W, H, D), optional
         Samples along X, Y, Z. Default: from the file name (see module docstring).
     dtype : str or numpy dtype, optional
         Sample type (``'uint8'``, ``'int16'``, ``'float32'``, ...). Default: from the name.
@@ -73,23 +73,23 @@ def read_raw(path: str | os.PathLike, shape_xyz=None, dtype=None, byteorder: str
     """
     # ---------------- Dimensions and type: explicit parameters, else the file name
     parsed = parse_name(path)
-    if shape_xyz is None or dtype is None:
+    if dims is None or dtype is None:
         if parsed is None:
-            missing = " and ".join(n for n, v in (("shape_xyz", shape_xyz),
+            missing = " and ".join(n for n, v in (("dims", dims),
                                                    ("dtype", dtype)) if v is None)
             raise VolumeFormatError(
                 f"{path}: a raw file carries no header, and {missing} could not be taken "
                 f"from its name: {_HOW}")
-        shape_xyz = parsed[0] if shape_xyz is None else shape_xyz
+        dims = parsed[0] if dims is None else dims
         dtype = parsed[1] if dtype is None else dtype
     try:
-        shape_xyz = tuple(int(n) for n in shape_xyz)
+        shape_xyz = tuple(int(n) for n in dims)
     except (TypeError, ValueError) as e:
         raise VolumeFormatError(
-            f"{path}: shape_xyz must be 3 integers (W, H, D), got {shape_xyz!r}") from e
+            f"{path}: dims must be 3 integers (W, H, D), got {dims!r}") from e
     if len(shape_xyz) != 3:
         raise VolumeFormatError(
-            f"{path}: shape_xyz must be 3 integers (W, H, D), got {shape_xyz!r}")
+            f"{path}: dims must be 3 integers (W, H, D), got {dims!r}")
     dt = _dtype(path, dtype)
     if byteorder not in _BYTEORDERS:
         raise VolumeFormatError(

@@ -12,7 +12,7 @@ How :func:`read_volume` chooses:
 3. otherwise the first bytes decide (magic numbers: ``\\x93NUMPY``, ``NRRD``, ``VOL``,
    NIfTI's ``sizeof_hdr`` 348/540 with its magic, ``DICM`` at byte 128, a ``.den``
    header whose ``map_length`` matches the file size), or explicit raw options
-   (``shape_xyz`` and ``dtype``) make it a raw file.
+   (``dims`` and ``dtype``) make it a raw file.
 
 Readers of NRRD, NIfTI and DICOM need optional libraries (extras ``nrrd``, ``nifti``,
 ``dicom``); they are imported only when such a file is read, and a missing one raises
@@ -79,7 +79,7 @@ FORMATS: tuple[Format, ...] = (
     Format("DICOM", read_dicom, (".dcm", ".dicom", ".ima"), lambda h, n: sniff_dicom(h),
            extra="dicom"),
     Format("VolPack .den", read_den, (".den",), _sniff_den),
-    Format("raw", read_raw, (".raw",), None, options=("shape_xyz", "dtype", "byteorder")),
+    Format("raw", read_raw, (".raw",), None, options=("dims", "dtype", "byteorder")),
 )
 _BY_NAME = {f.name: f for f in FORMATS}
 DICOM = _BY_NAME["DICOM"]
@@ -125,14 +125,14 @@ def format_of(path: str | os.PathLike, options=()) -> Format:
     if fmt is not None:
         return fmt
     fmt = _by_content(path) if path.is_file() else None
-    if fmt is None and {"shape_xyz", "dtype"} <= set(options):
+    if fmt is None and {"dims", "dtype"} <= set(options):
         return RAW
     if fmt is None:
         ext = path.suffix.lower()
         raise VolumeFormatError(
             f"{path}: unknown volume file extension {repr(ext) if ext else '(none)'} and "
             f"unrecognised content; supported: {', '.join(sorted(READERS))}, a DICOM "
-            f"folder, or a raw file with shape_xyz= and dtype= given")
+            f"folder, or a raw file with the options dims and dtype given")
     return fmt
 
 
@@ -143,7 +143,7 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
 
     - ``spacing``, ``origin`` (X, Y, Z), any format: replace the file's own (the grid
       axes keep their directions; see :meth:`Volume.with_geometry`);
-    - ``shape_xyz``, ``dtype``, ``byteorder``: raw files (see :mod:`.raw`);
+    - ``dims``, ``dtype``, ``byteorder``: raw files (see :mod:`.raw`);
     - ``channel``: NRRD and NIfTI files with a channel axis.
 
     An option the chosen format does not take, or an unknown one, is refused with

@@ -39,6 +39,8 @@ MAX_SAMPLES = 1 << 30
 # A to_object whose axes are closer to coplanar than this (|det| / product of the
 # column lengths, 1 for orthogonal axes) is refused: rays could not be mapped into it.
 MIN_AXIS_INDEPENDENCE = 1e-6
+# Named object-space frames (Volume.frame); None: the file names none
+FRAMES = (None, "RAS")
 
 
 def _triple(name: str, value, *, positive: bool) -> tuple[float, float, float]:
@@ -105,6 +107,10 @@ class Volume:
         Grid -> object affine for axes that spacing and origin cannot express (rotated,
         sheared, mirrored). ``spacing`` / ``origin``, if also given, must agree with it.
         Default None: ``translate(origin) @ scale(spacing)``.
+    frame : ``"RAS"`` or None
+        What object space is: ``"RAS"`` for the patient frame of medical files (RAS+
+        millimetres: x to the patient's right, y anterior, z superior; NIfTI, DICOM,
+        NRRD patient spaces), None for a frame the file does not name.
 
     Outcomes for awkward data (see ``docs/volumes.md``): NaN/inf samples, fewer than 2
     samples along an axis, more than :attr:`MAX_SAMPLES` samples are refused
@@ -116,6 +122,7 @@ class Volume:
     spacing: tuple[float, float, float] | float | None = None
     origin: tuple[float, float, float] | float | None = None
     to_object: np.ndarray | None = None
+    frame: str | None = None
 
     MAX_SAMPLES: ClassVar[int] = MAX_SAMPLES
 
@@ -145,6 +152,8 @@ class Volume:
                 f"volume contains {int(bad.sum())} NaN/inf samples (first at "
                 f"x={i}, y={j}, z={k}: {arr[k, j, i]}); clean the data first (values beyond "
                 f"float32's range count as inf)")
+        if self.frame not in FRAMES:
+            raise VolumeDataError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         arr.setflags(write=False)
         object.__setattr__(self, "data", arr)
         # Cached: iso-value checks (every set_iso) must not rescan the samples
@@ -212,6 +221,31 @@ class Volume:
         m[:3, 3] = self.origin
         return m
 
+    def bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Object-space (X, Y, Z) corners ``(lo, hi)`` of the axis-aligned box around
+        the grid's nodes (through :meth:`grid_to_object`)."""
+        corners = np.array([[x, y, z, 1.0] for x in (0, self.cells_xyz[0])
+                            for y in (0, self.cells_xyz[1]) for z in (0, self.cells_xyz[2])])
+        world = (corners @ self.grid_to_object().T)[:, :3]
+        return tuple(world.min(axis=0).tolist()), tuple(world.max(axis=0).tolist())
+
+    @property
+    def orientation(self) -> str | None:
+        """The anatomical orientation code of the grid axes (X, Y, Z), e.g. ``"LAS"``:
+        the direction each grid axis points *to* (nibabel's ``aff2axcodes``: R/L, A/P,
+        S/I along the world axis it is closest to); None without a named frame."""
+        if self.frame != "RAS":
+            return None
+        # Greedy on the normalised columns: the largest entry left picks its world axis
+        # for its grid axis, so oblique grids still get three distinct letters
+        lin = self.grid_to_object()[:3, :3] / np.asarray(self.spacing)
+        weight, codes = np.abs(lin), [""] * 3
+        for _ in range(3):
+            world, grid = np.unravel_index(int(np.argmax(weight)), weight.shape)
+            codes[grid] = ("RL", "AP", "SI")[world][0 if lin[world, grid] > 0 else 1]
+            weight[world, :], weight[:, grid] = -1, -1
+        return "".join(codes)
+
     def with_geometry(self, *, spacing=None, origin=None) -> "Volume":
         """A copy with new spacing and/or origin (None keeps the current value).
 
@@ -225,11 +259,11 @@ class Volume:
         origin = self.origin if origin is None else _triple("origin", origin,
                                                             positive=False)
         if self.to_object is None:
-            return Volume(self.data, spacing=spacing, origin=origin)
+            return Volume(self.data, spacing=spacing, origin=origin, frame=self.frame)
         m = self.grid_to_object()
         m[:3, :3] *= np.asarray(spacing) / np.asarray(self.spacing)
         m[:3, 3] = origin
-        return Volume(self.data, to_object=m)
+        return Volume(self.data, to_object=m, frame=self.frame)
 
     # ---------------------------------------------------------------- iso-value
     def check_iso(self, iso: float) -> float:
@@ -252,5 +286,6 @@ class Volume:
         lo, hi = self.value_range
         place = ("" if self.to_object is None else
                  f", to_object={np.array2string(self.to_object, separator=', ')}")
+        frame = "" if self.frame is None else f", frame={self.frame!r}"
         return (f"Volume(shape_xyz={self.shape_xyz}, spacing={self.spacing}, "
-                f"origin={self.origin}{place}, range=[{lo:g}, {hi:g}])")
+                f"origin={self.origin}{place}{frame}, range=[{lo:g}, {hi:g}])")

@@ -1,0 +1,77 @@
+"""The ``isosurface`` shape's reader parameters: from scene properties to a Volume.
+
+The shape (``mi.Properties`` from XML, or a dict), ``isomitsuba info`` and
+:func:`isomitsuba.autoscene.volume_scene` read a volume from the same parameters,
+spelled alike everywhere (XML, Python, and ``--NAME`` on the command line):
+
+- ``filename`` (a file, a DICOM folder or a data-set name, found by
+  :func:`isomitsuba.data.resolve_data_file`) or ``data`` (a (Z, Y, X) tensor);
+- ``spacing``: one number or ``X,Y,Z`` (a vector, a list or a string ``"1,1,2"``);
+- ``dims`` (``"X,Y,Z"`` or ``"XxYxZ"``), ``dtype``, ``byteorder``: raw files;
+- ``channel``: multi-channel files.
+
+Importing this module needs no Mitsuba variant.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from ..data import resolve_data_file
+from ..errors import ParameterError
+from .readers import read_volume
+from .volume import Volume
+
+# Options of the file readers (docs/volumes.md), passed on where the format takes them
+READER_PARAMETERS = ("dims", "dtype", "byteorder", "channel")
+
+
+def get(props, name, default=None):
+    """Read one property from a ``mi.Properties`` or a plain dict."""
+    if isinstance(props, dict):
+        return props.get(name, default)
+    return props[name] if name in props else default
+
+
+def _numbers(name: str, value, count: int, kind=float) -> tuple:
+    """A parameter given as a number, a vector or a string such as ``"1,1,2"`` /
+    ``"64x80x48"``: ``count`` finite values of type ``kind`` (a single float is
+    repeated)."""
+    try:
+        text = value if isinstance(value, str) else ",".join(
+            repr(float(v)) for v in np.array(value, dtype=np.float64).reshape(-1))
+        values = [float(v) for v in re.split(r"[,x\s]+", text.strip()) if v]
+    except (TypeError, ValueError):
+        values = []
+    if kind is float and len(values) == 1:
+        values *= count
+    if not (len(values) == count and np.all(np.isfinite(values))
+            and (kind is float or all(v == int(v) for v in values))):
+        what = "integers X,Y,Z" if kind is int and count == 3 else \
+            "an integer" if kind is int else "a number or three numbers X,Y,Z"
+        raise ParameterError(f'isosurface: {name} must be {what}, got "{value}"')
+    return tuple(kind(v) for v in values)
+
+
+def load_volume(props) -> Volume:
+    """The :class:`Volume` an ``isosurface`` description (``mi.Properties`` or a dict)
+    names: ``filename`` read with the reader parameters, or ``data``, with ``spacing``."""
+    filename, data = get(props, "filename"), get(props, "data")
+    if (filename is None) == (data is None):
+        raise ParameterError('isosurface: give exactly one of "filename" and "data"')
+    spacing = get(props, "spacing")
+    if spacing is not None:
+        spacing = _numbers("spacing", spacing, 3)
+    if filename is not None:
+        dims = get(props, "dims")
+        channel = get(props, "channel")
+        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
+                           dims=None if dims is None else _numbers("dims", dims, 3, int),
+                           dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
+                           channel=None if channel is None else _numbers("channel", channel,
+                                                                         1, int)[0])
+    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
+
+
