@@ -173,7 +173,7 @@ def _write(bitmap, out_exr: Path, out_png: Path):
 
 
 # Reader options: CLI flag name = read_volume / isosurface parameter name
-READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing")
+READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "nan", "cap")
 # Options of `render VOLUME` that an XML scene sets itself
 VOLUME_FLAGS = ("iso", "view", "size", "save_scene", "integrator", "method", "normals",
                 "traversal") + READER_FLAGS
@@ -190,7 +190,7 @@ def cli_spelling(message: str) -> str:
 def _reader_options(args) -> dict:
     """The reader options given on the command line, as isosurface parameters."""
     return {name: getattr(args, name) for name in READER_FLAGS
-            if getattr(args, name, None) is not None}
+            if getattr(args, name, None) is not None and getattr(args, name) is not False}
 
 
 def _is_scene(path: Path) -> bool:
@@ -350,7 +350,11 @@ def _info(args) -> int:
     print(f"  spacing     {sx:g}, {sy:g}, {sz:g} (X, Y, Z); extent "
           + " x ".join(f"{e:g}" for e in volume.extent))
     _print_geometry(volume)
-    print(f"  values      min {lo:g}, max {hi:g}, mean {data.mean():g} (as float32)")
+    replaced = (f"{volume.nonfinite} NaN/inf read as {volume.nan:g} (--nan)"
+                if volume.nonfinite else "no NaN/inf")
+    print(f"  samples     {volume.source_dtype} as read (float32 here); {replaced}"
+          + ("; capped: padded by one node of the minimum (--cap)" if args.cap else ""))
+    print(f"  values      min {lo:g}, max {hi:g}, mean {data.mean():g}")
     if lo == hi:
         print("  constant volume: no iso-surface")
         return 0
@@ -391,6 +395,12 @@ def _add_reader_options(parser) -> None:
     group.add_argument("--spacing", metavar="S|X,Y,Z",
                        help="node spacing, replacing the file's (the axes keep their "
                             "directions)")
+    group.add_argument("--nan", type=float, metavar="VALUE",
+                       help="read NaN / inf samples as VALUE (e.g. the background); "
+                            "default: refused")
+    group.add_argument("--cap", action="store_true",
+                       help="close surfaces at the grid boundary (pad one node of the "
+                            "data minimum)")
 
 
 # Defaults of the volume options (an XML scene refuses them only when changed)

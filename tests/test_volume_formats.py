@@ -609,7 +609,7 @@ def test33_registry_options(tmp_path):
                                                 r"raw only\)"):
         read_volume(path, dims=(6, 5, 4), dtype="int16")
     with pytest.raises(VolumeFormatError, match=r"unknown read_volume option\(s\) colour; "
-                                                r"valid: spacing, origin, byteorder, channel"):
+                                                r"valid: spacing, origin, nan, byteorder, channel"):
         read_volume(path, colour=1)
     np.save(tmp_path / "a.npy", ramp())
     with pytest.raises(VolumeFormatError, match=r"channel do not apply to NumPy \.npy files "

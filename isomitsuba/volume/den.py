@@ -44,7 +44,7 @@ def _byteorder(path, head: bytes) -> str:
         f"00 01), found bytes {head[:2].hex(' ')}")
 
 
-def read_den(path: str | os.PathLike) -> Volume:
+def read_den(path: str | os.PathLike, *, nan=None) -> Volume:
     """Read a VolPack ``.den`` file (either byte order) into a :class:`Volume`.
 
     The header is checked in full before any data is allocated: magic number,
@@ -98,7 +98,7 @@ def read_den(path: str | os.PathLike) -> Volume:
         data = np.fromfile(f, dtype=np.uint8, count=map_length)
     nx, ny, nz = map_len
     try:
-        return Volume(data.reshape(nz, ny, nx))
+        return Volume(data.reshape(nz, ny, nx), nan=nan)
     except VolumeDataError as e:
         raise VolumeDataError(f"{path}: {e}") from e
 

@@ -226,7 +226,7 @@ def _slice_step(path, slices: list[_Slice], normal: np.ndarray) -> np.ndarray:
     return step
 
 
-def read_dicom(path: str | os.PathLike) -> Volume:
+def read_dicom(path: str | os.PathLike, *, nan=None) -> Volume:
     """Read a DICOM series (a folder, or one file of it) into a :class:`Volume`.
 
     See the module docstring for slice order, geometry (RAS+) and what is refused.
@@ -294,7 +294,7 @@ def read_dicom(path: str | os.PathLike) -> Volume:
                 f"(rows, columns) = {(first.rows, first.columns)}")
         data[k] = pixels.astype(np.float64) * s.slope + s.intercept
         s.dataset = None  # free as we go
-    return make_volume(path, data, to_object=to_object, frame="RAS")
+    return make_volume(path, data, to_object=to_object, frame="RAS", nan=nan)
 
 
 def write_dicom_series(directory: str | os.PathLike, data, *, spacing=(1.0, 1.0, 1.0),

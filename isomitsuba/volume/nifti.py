@@ -104,7 +104,8 @@ def _parse_header(path, nib, version: int, head: bytes):
     return header, shape, dtype, affine
 
 
-def read_nifti(path: str | os.PathLike, *, channel: int | None = None) -> Volume:
+def read_nifti(path: str | os.PathLike, *, channel: int | None = None,
+               nan=None) -> Volume:
     """Read a NIfTI-1/2 ``.nii`` or ``.nii.gz`` file into a :class:`Volume`.
 
     See the module docstring for axis order, geometry (RAS+ affine) and channels.
@@ -167,7 +168,8 @@ def read_nifti(path: str | os.PathLike, *, channel: int | None = None) -> Volume
         except (HeaderDataError, ValueError, OSError, EOFError, OverflowError) as e:
             raise VolumeFormatError(f"{path}: unreadable NIfTI data: {e}") from e
     # (i, j, k) = (x, y, z) -> tensor order (Z, Y, X)
-    return make_volume(path, array.transpose(2, 1, 0), to_object=affine, frame="RAS")
+    return make_volume(path, array.transpose(2, 1, 0), to_object=affine, frame="RAS",
+                       nan=nan)
 
 
 def write_nifti(path: str | os.PathLike, volume: Volume) -> None:

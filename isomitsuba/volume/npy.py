@@ -51,7 +51,7 @@ def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
     return shape, dtype, head.tell()
 
 
-def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
+def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) -> Volume:
     """Read a 3-D (Z, Y, X) numeric array from a ``.npy`` file into a :class:`Volume`.
 
     ``spacing`` and ``origin`` are in (X, Y, Z) order; default 1 and (0, 0, 0).
@@ -69,10 +69,15 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
     if dtype.kind not in "biuf":
         raise VolumeFormatError(
             f"{path}: unsupported .npy dtype {dtype}: expected bool, integer or float")
-    if len(shape) != 3:
+    # Size-1 axes beyond three are dropped (as NIfTI's and NRRD's readers do), the
+    # leading ones first: (1, Z, Y, X) and (Z, Y, X, 1) are 3-D volumes
+    spatial = list(shape)
+    while len(spatial) > 3 and 1 in spatial:
+        spatial.remove(1)
+    if len(spatial) != 3:
         raise VolumeDataError(
             f"{path}: expected a 3-D array in (Z, Y, X) order, found {len(shape)}-D "
-            f"with shape {shape}")
+            f"with shape {shape} (size-1 axes beyond three are dropped)")
     if min(shape) < 0:
         raise VolumeFormatError(
             f"{path}: invalid .npy shape {shape}: expected non-negative dimensions")
@@ -90,13 +95,13 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None) -> Volume:
     # ---------------- Map, then copy: the Volume must not hold the file open
     try:
         mapped = np.load(path, mmap_mode="r", allow_pickle=False)
-        data = np.array(mapped)
+        data = np.array(mapped).reshape(spatial)
     except (ValueError, EOFError, OSError, OverflowError) as e:
         raise VolumeFormatError(f"{path}: malformed .npy file: {e}") from e
     del mapped
     try:
         return Volume(data,
                       spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
-                      origin=(0.0, 0.0, 0.0) if origin is None else origin)
+                      origin=(0.0, 0.0, 0.0) if origin is None else origin, nan=nan)
     except VolumeDataError as e:
         raise VolumeDataError(f"{path}: {e}") from e

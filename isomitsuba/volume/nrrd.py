@@ -215,7 +215,8 @@ def _data_source(path, header, f):
     return open(data_path, "rb"), size, True
 
 
-def read_nrrd(path: str | os.PathLike, *, channel: int | None = None) -> Volume:
+def read_nrrd(path: str | os.PathLike, *, channel: int | None = None,
+              nan=None) -> Volume:
     """Read a NRRD volume (8/16/32/64-bit integers or floats) into a :class:`Volume`.
 
     ``channel`` selects one channel of a multi-channel (4-D) file; see the module
@@ -297,7 +298,8 @@ def read_nrrd(path: str | os.PathLike, *, channel: int | None = None) -> Volume:
     assert data.shape == shape_xyz[::-1]
     patient = (header.get("space directions") is not None
                and str(header.get("space", "")).lower() in _TO_RAS)
-    return make_volume(path, data, to_object=to_object, frame="RAS" if patient else None)
+    return make_volume(path, data, to_object=to_object, frame="RAS" if patient else None,
+                       nan=nan)
 
 
 def _read_samples(path, src, src_size, encoding, dtype, count, n_bytes, byte_skip):

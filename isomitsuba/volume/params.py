@@ -8,7 +8,10 @@ spelled alike everywhere (XML, Python, and ``--NAME`` on the command line):
   :func:`isomitsuba.data.resolve_data_file`) or ``data`` (a (Z, Y, X) tensor);
 - ``spacing``: one number or ``X,Y,Z`` (a vector, a list or a string ``"1,1,2"``);
 - ``dims`` (``"X,Y,Z"`` or ``"XxYxZ"``), ``dtype``, ``byteorder``: raw files;
-- ``channel``: multi-channel files.
+- ``channel``: multi-channel files;
+- ``nan``: the value of NaN / +-inf samples (default: refused), any format;
+- ``cap``: close surfaces at the grid boundary (:meth:`Volume.capped`), files and
+  ``data`` alike.
 
 Importing this module needs no Mitsuba variant.
 """
@@ -25,7 +28,7 @@ from .readers import read_volume
 from .volume import Volume
 
 # Options of the file readers (docs/volumes.md), passed on where the format takes them
-READER_PARAMETERS = ("dims", "dtype", "byteorder", "channel")
+READER_PARAMETERS = ("dims", "dtype", "byteorder", "channel", "nan", "cap")
 
 
 def get(props, name, default=None):
@@ -42,15 +45,16 @@ def _numbers(name: str, value, count: int, kind=float) -> tuple:
     try:
         text = value if isinstance(value, str) else ",".join(
             repr(float(v)) for v in np.array(value, dtype=np.float64).reshape(-1))
-        values = [float(v) for v in re.split(r"[,x\s]+", text.strip()) if v]
+        separators = r"[,x\s]+" if kind is int else r"[,\s]+"    # "64x80x48": dims
+        values = [float(v) for v in re.split(separators, text.strip()) if v]
     except (TypeError, ValueError):
         values = []
     if kind is float and len(values) == 1:
         values *= count
     if not (len(values) == count and np.all(np.isfinite(values))
             and (kind is float or all(v == int(v) for v in values))):
-        what = "integers X,Y,Z" if kind is int and count == 3 else \
-            "an integer" if kind is int else "a number or three numbers X,Y,Z"
+        what = ("integers X,Y,Z" if kind is int and count == 3 else "an integer" if kind
+                is int else "a number or three numbers X,Y,Z" if count == 3 else "a number")
         raise ParameterError(f'isosurface: {name} must be {what}, got "{value}"')
     return tuple(kind(v) for v in values)
 
@@ -64,14 +68,27 @@ def load_volume(props) -> Volume:
     spacing = get(props, "spacing")
     if spacing is not None:
         spacing = _numbers("spacing", spacing, 3)
+    nan = get(props, "nan")
+    nan = None if nan is None else _numbers("nan", nan, 1)[0]
     if filename is not None:
         dims = get(props, "dims")
         channel = get(props, "channel")
-        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
-                           dims=None if dims is None else _numbers("dims", dims, 3, int),
-                           dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
-                           channel=None if channel is None else _numbers("channel", channel,
-                                                                         1, int)[0])
-    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
+        volume = read_volume(
+            resolve_data_file(str(filename)), spacing=spacing, nan=nan,
+            dims=None if dims is None else _numbers("dims", dims, 3, int),
+            dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
+            channel=None if channel is None else _numbers("channel", channel, 1, int)[0])
+    else:
+        volume = Volume(np.array(data), spacing=1.0 if spacing is None else spacing, nan=nan)
+    return volume.capped() if _flag("cap", get(props, "cap", False)) else volume
+
+
+def _flag(name: str, value) -> bool:
+    """A boolean parameter (``true`` / ``false`` also as strings)."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+        return value.strip().lower() == "true"
+    raise ParameterError(f'isosurface: {name} must be true or false, got "{value}"')
 
 

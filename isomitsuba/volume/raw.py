@@ -57,7 +57,7 @@ def _dtype(path, dtype) -> np.dtype:
 
 
 def read_raw(path: str | os.PathLike, dims=None, dtype=None, byteorder: str = "<",
-             *, spacing=None, origin=None) -> Volume:
+             *, spacing=None, origin=None, nan=None) -> Volume:
     """Read a headerless raw volume (x fastest) into a :class:`Volume`.
 
     Parameters
@@ -109,7 +109,8 @@ def read_raw(path: str | os.PathLike, dims=None, dtype=None, byteorder: str = "<
     if data.size != count:  # the file changed under us
         raise VolumeFormatError(f"{path}: expected {count} samples, read {data.size}")
     nx, ny, nz = shape_xyz
-    return make_volume(path, data.reshape(nz, ny, nx), spacing=spacing, origin=origin)
+    return make_volume(path, data.reshape(nz, ny, nx), spacing=spacing, origin=origin,
+                       nan=nan)
 
 
 def write_raw(path: str | os.PathLike, data, byteorder: str = "<") -> None:

@@ -88,8 +88,9 @@ RAW = _BY_NAME["raw"]
 #: Extension -> reader, for every extension some format claims.
 READERS: dict[str, Callable[..., Volume]] = {
     ext: f.reader for f in FORMATS for ext in f.extensions}
-#: Every option :func:`read_volume` knows. ``spacing`` / ``origin`` apply to all formats.
-OPTIONS = ("spacing", "origin") + tuple(sorted({o for f in FORMATS for o in f.options}))
+#: Every option :func:`read_volume` knows. ``spacing``, ``origin``, ``nan`` apply to all
+#: formats (every reader takes ``nan``: the value of NaN / inf samples).
+OPTIONS = ("spacing", "origin", "nan") + tuple(sorted({o for f in FORMATS for o in f.options}))
 
 
 def _by_extension(path: Path) -> Format | None:
@@ -143,6 +144,8 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
 
     - ``spacing``, ``origin`` (X, Y, Z), any format: replace the file's own (the grid
       axes keep their directions; see :meth:`Volume.with_geometry`);
+    - ``nan``, any format: the value NaN and +-inf samples get (``Volume.nan``; their
+      count is ``Volume.nonfinite``), instead of refusing them;
     - ``dims``, ``dtype``, ``byteorder``: raw files (see :mod:`.raw`);
     - ``channel``: NRRD and NIfTI files with a channel axis.
 
@@ -158,6 +161,7 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
             f"{', '.join(OPTIONS)}")
     fmt = format_of(path, options)
     spacing, origin = options.pop("spacing", None), options.pop("origin", None)
+    nan = options.pop("nan", None)
     refused = sorted(set(options) - set(fmt.options))
     if refused:
         users = {o: [f.name for f in FORMATS if o in f.options] for o in refused}
@@ -165,7 +169,7 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
             f"{path}: option(s) {', '.join(refused)} do not apply to {fmt.name} files ("
             + "; ".join(f"{o}: {', '.join(u)} only" for o, u in users.items()) + ")")
     try:
-        volume = fmt.reader(path, **options)
+        volume = fmt.reader(path, nan=nan, **options)
     except MissingReaderError:
         raise
     except VolumeFormatError as e:

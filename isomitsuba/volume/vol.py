@@ -54,7 +54,7 @@ def _spacing_origin(path, bbox, shape_xyz):
     return tuple(spacing), tuple(lo.tolist())
 
 
-def read_vol(path: str | os.PathLike) -> Volume:
+def read_vol(path: str | os.PathLike, *, nan=None) -> Volume:
     """Read a single-channel float32 Mitsuba ``.vol`` file into a :class:`Volume`.
 
     The header is checked in full (magic, version 3, encoding 1, positive
@@ -114,7 +114,7 @@ def read_vol(path: str | os.PathLike) -> Volume:
         # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
         data = np.fromfile(f, dtype="<f4", count=count)
     try:
-        return Volume(data.reshape(nz, ny, nx), spacing=spacing, origin=origin)
+        return Volume(data.reshape(nz, ny, nx), spacing=spacing, origin=origin, nan=nan)
     except VolumeDataError as e:
         raise VolumeDataError(f"{path}: {e}") from e
 

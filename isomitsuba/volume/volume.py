@@ -27,7 +27,7 @@ Placement (grid space -> object space), :meth:`Volume.grid_to_object`:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -111,6 +111,10 @@ class Volume:
         What object space is: ``"RAS"`` for the patient frame of medical files (RAS+
         millimetres: x to the patient's right, y anterior, z superior; NIfTI, DICOM,
         NRRD patient spaces), None for a frame the file does not name.
+    nan : float, optional
+        The value of NaN and +-inf samples (e.g. the background of a resampled scan
+        whose outside of the field of view is NaN); their count is kept in
+        ``nonfinite``. Default None: such samples are refused.
 
     Outcomes for awkward data (see ``docs/volumes.md``): NaN/inf samples, fewer than 2
     samples along an axis, more than :attr:`MAX_SAMPLES` samples are refused
@@ -123,6 +127,11 @@ class Volume:
     origin: tuple[float, float, float] | float | None = None
     to_object: np.ndarray | None = None
     frame: str | None = None
+    nan: float | None = None
+    #: How many samples were NaN or +-inf in the input (replaced by ``nan``)
+    nonfinite: int = field(default=0, init=False)
+    #: The samples' type before the conversion to float32 (e.g. ``"uint8"``)
+    source_dtype: str = field(default="float32", init=False)
 
     MAX_SAMPLES: ClassVar[int] = MAX_SAMPLES
 
@@ -143,15 +152,24 @@ class Volume:
             raise VolumeDataError(f"volume data must be numeric, got dtype {arr.dtype}")
         if np.iscomplexobj(arr):
             raise VolumeDataError(f"volume data must be real, got dtype {arr.dtype}")
+        object.__setattr__(self, "source_dtype", str(arr.dtype))
         with np.errstate(over="ignore"):  # float64 beyond float32's range -> inf, below
             arr = np.ascontiguousarray(arr, dtype=np.float32)
         bad = ~np.isfinite(arr)
         if bad.any():
             k, j, i = np.argwhere(bad)[0]
-            raise VolumeDataError(
-                f"volume contains {int(bad.sum())} NaN/inf samples (first at "
-                f"x={i}, y={j}, z={k}: {arr[k, j, i]}); clean the data first (values beyond "
-                f"float32's range count as inf)")
+            if self.nan is None:
+                raise VolumeDataError(
+                    f"volume contains {int(bad.sum())} NaN/inf samples (first at x={i}, "
+                    f"y={j}, z={k}: {arr[k, j, i]}): give the option nan=VALUE to read "
+                    f"them as VALUE (e.g. the background), or clean the data first "
+                    f"(values beyond float32's range count as inf)")
+            fill = float(self.nan)
+            if not np.isfinite(np.float32(fill)):
+                raise VolumeDataError(f"nan must be a finite float32 value, got {self.nan!r}")
+            arr = arr.copy()  # never the caller's array
+            arr[bad] = fill
+            object.__setattr__(self, "nonfinite", int(bad.sum()))
         if self.frame not in FRAMES:
             raise VolumeDataError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         arr.setflags(write=False)
@@ -259,11 +277,34 @@ class Volume:
         origin = self.origin if origin is None else _triple("origin", origin,
                                                             positive=False)
         if self.to_object is None:
-            return Volume(self.data, spacing=spacing, origin=origin, frame=self.frame)
+            return self._derived(self.data, spacing=spacing, origin=origin)
         m = self.grid_to_object()
         m[:3, :3] *= np.asarray(spacing) / np.asarray(self.spacing)
         m[:3, 3] = origin
-        return Volume(self.data, to_object=m, frame=self.frame)
+        return self._derived(self.data, to_object=m)
+
+    def capped(self) -> "Volume":
+        """A copy padded by one node of the data minimum on every side, one grid step
+        further out (the affine shifted by -1 node along each axis): every iso-surface
+        that reaches the grid's boundary is closed there, in the new outer cells.
+
+        The minimum lies outside every surface (iso-values are strictly above it, and
+        the object is the higher-value side), and it keeps the value range, so the same
+        iso-values stay valid. The surface inside the old grid is unchanged.
+        """
+        padded = np.pad(self.data, 1, mode="constant", constant_values=self.value_range[0])
+        m = self.grid_to_object() @ np.array([[1.0, 0, 0, -1], [0, 1, 0, -1],
+                                              [0, 0, 1, -1], [0, 0, 0, 1]])
+        if self.to_object is None:
+            return self._derived(padded, spacing=self.spacing, origin=tuple(m[:3, 3]))
+        return self._derived(padded, to_object=m)
+
+    def _derived(self, data, **geometry) -> "Volume":
+        """A Volume of new data / geometry that keeps what was said of the input."""
+        out = Volume(data, frame=self.frame, nan=self.nan, **geometry)
+        object.__setattr__(out, "nonfinite", self.nonfinite)
+        object.__setattr__(out, "source_dtype", self.source_dtype)
+        return out
 
     # ---------------------------------------------------------------- iso-value
     def check_iso(self, iso: float) -> float:
