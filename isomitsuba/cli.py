@@ -13,6 +13,10 @@ Subcommands:
     weighted by samples; on a terminal, a progress line on stderr shows the pass,
     elapsed time and ETA.
 
+``sweep scene.xml -o 'out/frame_{i}.exr' [-D key=start:stop:step ...] [--orbit N]
+[--cluster SPEC] [--force]``
+    Many frames on a Dask cluster: see :mod:`isomitsuba.distributed.commands`.
+
 ``info VOLUME``
     Dimensions, spacing, value range and a text histogram of a volume file, with
     suggested iso-values and how each was computed.
@@ -44,8 +48,9 @@ BAR_WIDTH = 40        # characters of the longest histogram bar
 VALLEY_SMOOTHING = 9  # box-filter width, in bins, before looking for valleys
 
 
-class CLIError(Exception):
-    """Bad input detected by the command line itself."""
+class CLIError(ValueError):
+    """Bad input detected by the command line itself (a ValueError, so that it reads as
+    bad input also where this module runs as ``__main__`` and is imported again)."""
 
 
 # ------------------------------------------------------------------ errors
@@ -377,6 +382,9 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)
+
+    from .distributed.commands import add_sweep     # distributed rendering (Dask)
+    add_sweep(sub, DEFAULT_VARIANT)
     return parser
 
 
