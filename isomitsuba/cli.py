@@ -23,6 +23,10 @@ Subcommands:
     text histogram of a volume file, with suggested iso-values and how each was found.
     The reader options are the isosurface shape's parameters of the same names.
 
+``sweep scene.xml -o 'out/frame_{i}.exr' [-D key=start:stop:step ...] [--orbit N]
+[--cluster SPEC] [--force]``
+    Many frames on a Dask cluster: see :mod:`isomitsuba.distributed.commands`.
+
 Bad input (missing files, bad parameters, scene errors) prints one
 ``isomitsuba: error: ...`` message on stderr and exits with status 2; ``--debug``
 shows the full traceback instead.
@@ -48,8 +52,9 @@ HIST_BINS = 16        # bins of the printed histogram
 BAR_WIDTH = 40        # characters of the longest histogram bar
 
 
-class CLIError(Exception):
-    """Bad input detected by the command line itself."""
+class CLIError(ValueError):
+    """Bad input detected by the command line itself (a ValueError, so that it reads as
+    bad input also where this module runs as ``__main__`` and is imported again)."""
 
 
 # ------------------------------------------------------------------ errors
@@ -471,6 +476,9 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)
+
+    from .distributed.commands import add_sweep     # distributed rendering (Dask)
+    add_sweep(sub, DEFAULT_VARIANT)
     return parser
 
 
