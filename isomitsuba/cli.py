@@ -17,6 +17,10 @@ Subcommands:
     Dimensions, spacing, value range and a text histogram of a volume file, with
     suggested iso-values and how each was computed.
 
+``view VOLUME|SCENE.xml [--iso V] [--port P] [--no-browser] [--max-spp N]``
+    Explore the iso-surfaces in a browser: a local server (127.0.0.1) renders on the
+    CPU and prints its URL (``isomitsuba.viewer``, ``docs/viewer.md``).
+
 Bad input (missing files, bad parameters, scene errors) prints one
 ``isomitsuba: error: ...`` message on stderr and exits with status 2; ``--debug``
 shows the full traceback instead.
@@ -289,6 +293,26 @@ def valleys(counts: np.ndarray, width: int = VALLEY_SMOOTHING, keep: int = 2) ->
     return [k for _, k in sorted(found, reverse=True)[:keep]]
 
 
+def iso_suggestions(data: np.ndarray, value_range) -> list[tuple[list[float], str]]:
+    """Suggested iso-values of ``data`` over ``value_range = (lo, hi)``, ``lo < hi``:
+    ``(values, how they were computed)`` pairs, from a ``OTSU_BINS``-bin histogram (a
+    threshold is the upper edge of its bin). Statistics of the values, to be checked by
+    rendering (``info`` prints them, ``view`` marks them on its iso slider)."""
+    counts, edges = np.histogram(data, bins=OTSU_BINS, range=value_range)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    k = otsu(counts, centres)
+    k1, k2 = otsu3(counts, centres)
+    found = [([float(edges[k + 1])], "Otsu: best split into two classes "
+                                     "(e.g. background / object)"),
+             ([float(edges[k1 + 1]), float(edges[k2 + 1])],
+              "three-class Otsu: best split into three classes")]
+    for v in valleys(counts):
+        found.append(([float(edges[v + 1])], f"histogram valley: a prominent local minimum "
+                                             f"of the histogram smoothed over "
+                                             f"{VALLEY_SMOOTHING} bins"))
+    return found
+
+
 def _info(args) -> int:
     from .data import resolve_data_file
     from .volume import read_volume
@@ -319,22 +343,25 @@ def _info(args) -> int:
         print(f"    {a:10.4g} .. {b:<10.4g} {count:>10d} {100 * count / data.size:5.1f}%  {bar}")
 
     # ---------------- Suggested iso-values
-    counts, edges = np.histogram(data, bins=OTSU_BINS, range=(lo, hi))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    k = otsu(counts, centres)
-    k1, k2 = otsu3(counts, centres)
     print(f"  suggested iso-values (computed on a {OTSU_BINS}-bin histogram; a threshold is "
           f"the upper edge of its bin):")
-    print(f"    {edges[k + 1]:<10.4g} Otsu: best split into two classes "
-          f"(e.g. background / object)")
-    print(f"    {edges[k1 + 1]:<10.4g} {edges[k2 + 1]:<10.4g} three-class Otsu: best split "
-          f"into three classes")
-    for v in valleys(counts):
-        print(f"    {edges[v + 1]:<10.4g} histogram valley: a prominent local minimum of the "
-              f"histogram smoothed over {VALLEY_SMOOTHING} bins")
+    for values, how in iso_suggestions(data, (lo, hi)):
+        print("    " + "".join(f"{v:<10.4g} " for v in values) + how)
     print("  These are statistics of the values, not of the anatomy: check by rendering, "
           "e.g. -D iso=VALUE.")
     return 0
+
+
+# ------------------------------------------------------------------ view
+def _view(args) -> int:
+    import isomitsuba
+    isomitsuba.set_variant(args.variant)        # the viewer's modules need a variant
+    try:
+        from .viewer.server import main as serve
+    except ImportError as e:
+        raise CLIError(f"the viewer needs its extra: pip install 'isomitsuba[viewer]' ({e})")
+    return serve(args.source, iso=args.iso, port=args.port, open_browser=not args.no_browser,
+                 max_spp=args.max_spp, variant=args.variant)
 
 
 # ------------------------------------------------------------------ main
@@ -377,6 +404,23 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)
+
+    view = sub.add_parser("view", help="explore iso-surfaces interactively in a browser",
+                          description="Serve an interactive view of a volume's (or a "
+                                      "scene's) iso-surfaces on 127.0.0.1; see docs/viewer.md.")
+    view.add_argument("source", help="volume file (any format `info` reads) or a Mitsuba "
+                                     "XML scene with iso-surfaces")
+    view.add_argument("--iso", type=float, help="initial iso-value (default: the middle "
+                                                "of the data range, or the scene's)")
+    view.add_argument("--port", type=int, default=8765,
+                      help="port on 127.0.0.1 (default 8765; 0: any free port)")
+    view.add_argument("--no-browser", action="store_true", help="do not open a browser")
+    view.add_argument("--max-spp", type=int, default=64, metavar="N",
+                      help="samples per pixel to refine a still view to (default 64)")
+    view.add_argument("-m", "--variant", default=DEFAULT_VARIANT, help=argparse.SUPPRESS)
+    view.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                      help=argparse.SUPPRESS)
+    view.set_defaults(func=_view)
     return parser
 
 

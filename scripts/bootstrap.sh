@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Set up everything isomitsuba needs, idempotently; a no-op run takes well under a second.
 #
-#   1. system packages (apt): libllvm19 (Dr.Jit 1.5's LLVM backend needs libLLVM >= 17)
-#      and libvolpack1-dev (ships the BrainSmall CT data set);
-#   2. .venv/ with the project installed editable, with its dev extras;
+#   1. system packages (apt): libllvm19 (Dr.Jit 1.5's LLVM backend needs libLLVM >= 17),
+#      libvolpack1-dev (ships the BrainSmall CT data set), and chromium + chromium-driver
+#      (the headless browser of the viewer's tests);
+#   2. .venv/ with the project installed editable, with its dev and viewer extras;
 #   3. data/brainsmall.den, copied from libvolpack1-dev's examples (or its .deb);
 #   4. a report of the libLLVM Dr.Jit will load (isomitsuba/preflight.py).
 #
@@ -17,7 +18,7 @@ cd "$ROOT"
 PYTHON="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.isomitsuba-bootstrap"
-APT_PACKAGES=(libllvm19 libvolpack1-dev)
+APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver)
 DEN_NAME="brainsmall.den"
 DEN_DOC_DIR="/usr/share/doc/libvolpack1-dev/examples"
 DEN_DEST="$ROOT/data/$DEN_NAME"
@@ -108,8 +109,8 @@ if [ "${BOOTSTRAP_FORCE:-0}" != 1 ] && [ -f "$STAMP" ] \
         && [ "$(cat "$STAMP")" = "$want_stamp" ] && pins_ok $pins; then
     say "pip: up to date (${pins% }, isomitsuba editable)"
 else
-    say "pip: installing -e '.[dev]' (${pins% })"
-    "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e '.[dev]'
+    say "pip: installing -e '.[dev,viewer]' (${pins% })"
+    "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e '.[dev,viewer]'
     # shellcheck disable=SC2086
     pins_ok $pins || die "after pip install, the installed versions do not match: ${pins% }"
     echo "$want_stamp" > "$STAMP"
