@@ -30,9 +30,8 @@ import mitsuba as mi
 import numpy as np
 
 from ..cli import _write as write_images
-from ..cli import iso_suggestions
+from ..cli import _clean_message, iso_suggestions
 from ..errors import check_choice
-from ..integrators.bridge import isosurfaces
 from ..integrators.direct import SHADING
 from ..cell import METHODS, NORMALS
 from ..shape import TRAVERSALS
@@ -102,8 +101,13 @@ class Session:
     def _load(self):
         """(Re)load the scene from the document, keeping the camera and light mode."""
         scene = mi.load_string(self.document.to_xml())
-        isos = isosurfaces(scene)
-        if len(isos) != len(self.document.surfaces()):
+        # In document order (the scene may order its shapes otherwise), by id
+        by_id = {s.id(): s.isosurface for s in scene.shapes() if hasattr(s, "isosurface")}
+        try:
+            isos = [by_id[el.get("id")] for el in self.document.surfaces()]
+        except KeyError:
+            isos = []
+        if len(isos) != len(by_id):
             raise DocumentError("the scene's iso-surfaces could not be matched to the "
                                 "document (nested in a shape group?)")
         self.scene, self.isos = scene, isos
@@ -113,15 +117,13 @@ class Session:
         self.full_size = tuple(int(v) for v in self.film.size())
         sensor_id = self.document.sensor().get("id")
         self._key_camera = f"{sensor_id}.to_world"
+        self._lights = self._light_state()
         if self.camera is None:
+            # A new scene; a reload keeps the camera and lights, which the document holds
             bb = scene.bbox()
             self.camera = OrbitCamera(_matrix(self.params[self._key_camera]),
                                       0.5 * (np.array(bb.min) + np.array(bb.max)))
-            self._camera_moved = False
-        elif self._camera_moved:
-            self._apply_camera()
-        self._lights = self._light_state()
-        self._follow_from = (self.camera.to_world(), self._lights)
+            self._follow_from = (_matrix(self.params[self._key_camera]), self._lights)
         self._drag_scale = DRAG_SCALES[1]
         self._reset()
         self._volume_stats()
@@ -199,10 +201,11 @@ class Session:
             raise ViewerError(f"unknown request {kind!r}")
         try:
             changed = handler(message)
-        except (DocumentError, ValueError, KeyError, TypeError) as e:
-            if isinstance(e, ViewerError):
-                raise
-            raise ViewerError(str(e).strip("'\"")) from None
+        except ViewerError:
+            raise
+        except (ValueError, KeyError, TypeError, OSError, RuntimeError, ImportError) as e:
+            # Bad values, files that do not load, scenes Mitsuba refuses
+            raise ViewerError(_clean_message(e).strip("'\"")) from None
         self.seq += 1
         return bool(changed)
 
@@ -233,7 +236,6 @@ class Session:
             self.camera.zoom(dy)
         else:
             raise ViewerError(f"camera: op must be orbit, pan or zoom, got {op!r}")
-        self._camera_moved = True
         self._apply_camera()
         self._moving = True
         return False
@@ -302,7 +304,7 @@ class Session:
     def _on_follow(self, message):
         self.follow = bool(message.get("value"))
         self._lights = self._light_state()
-        self._follow_from = (self.camera.to_world(), self._lights)
+        self._follow_from = (_matrix(self.params[self._key_camera]), self._lights)
         return True
 
     def _on_option(self, message):
