@@ -27,6 +27,10 @@ Subcommands:
 [--cluster SPEC] [--force]``
     Many frames on a Dask cluster: see :mod:`isomitsuba.distributed.commands`.
 
+``view VOLUME|SCENE.xml [--iso V] [--port P] [--no-browser] [--max-spp N]``
+    Explore the iso-surfaces in a browser: a local server (127.0.0.1) renders on the
+    CPU and prints its URL (``isomitsuba.viewer``, ``docs/viewer.md``).
+
 Bad input (missing files, bad parameters, scene errors) prints one
 ``isomitsuba: error: ...`` message on stderr and exits with status 2; ``--debug``
 shows the full traceback instead.
@@ -383,6 +387,18 @@ def _info(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ view
+def _view(args) -> int:
+    import isomitsuba
+    isomitsuba.set_variant(args.variant)        # the viewer's modules need a variant
+    try:
+        from .viewer.server import main as serve
+    except ImportError as e:
+        raise CLIError(f"the viewer needs its extra: pip install 'isomitsuba[viewer]' ({e})")
+    return serve(args.source, iso=args.iso, port=args.port, open_browser=not args.no_browser,
+                 max_spp=args.max_spp, variant=args.variant)
+
+
 # ------------------------------------------------------------------ main
 def _add_reader_options(parser) -> None:
     """The reader options, shared by ``render VOLUME`` and ``info`` (same names as the
@@ -479,6 +495,23 @@ def _parser() -> argparse.ArgumentParser:
 
     from .distributed.commands import add_sweep     # distributed rendering (Dask)
     add_sweep(sub, DEFAULT_VARIANT)
+
+    view = sub.add_parser("view", help="explore iso-surfaces interactively in a browser",
+                          description="Serve an interactive view of a volume's (or a "
+                                      "scene's) iso-surfaces on 127.0.0.1; see docs/viewer.md.")
+    view.add_argument("source", help="volume file (any format `info` reads) or a Mitsuba "
+                                     "XML scene with iso-surfaces")
+    view.add_argument("--iso", type=float, help="initial iso-value (default: the middle "
+                                                "of the data range, or the scene's)")
+    view.add_argument("--port", type=int, default=8765,
+                      help="port on 127.0.0.1 (default 8765; 0: any free port)")
+    view.add_argument("--no-browser", action="store_true", help="do not open a browser")
+    view.add_argument("--max-spp", type=int, default=64, metavar="N",
+                      help="samples per pixel to refine a still view to (default 64)")
+    view.add_argument("-m", "--variant", default=DEFAULT_VARIANT, help=argparse.SUPPRESS)
+    view.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                      help=argparse.SUPPRESS)
+    view.set_defaults(func=_view)
     return parser
 
 
