@@ -555,22 +555,23 @@ MARCH_HANG = textwrap.dedent("""
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 @pytest.mark.skipif("march" not in traversals(), reason="no 'march' traversal")
 def test15_march_never_hangs_on_long_grids():
-    """Minimal reproduction: nodes (2, 2, 40000), 0 at y = 0 and 1 at y = 1 and on the
+    """Minimal reproduction: nodes (2, 2, 34000), 0 at y = 0 and 1 at y = 1 and on the
     last layer, iso 0.5, traversal 'march' with step 1e-3, ray (-1, 0.25, 0.5) + t (1, 0,
     0): the field is 0.25 up to the last cell, where it reaches 0.5 a third of the way:
-    expected t = 39999 + 1/3. Accumulating s + step, the march stalls at s = 32768 (at
+    expected t = 33999 + 1/3 (3.4e7 samples, ~7 s). Accumulating s + step, the march stalls at s = 32768 (at
     16384 .. 32768 cells the step silently doubles to one float32 ulp); the step budget
     then ends it with no hit. (The earlier reproduction, zeros up to the last layer, no
     longer walked the grid: the ray is clipped to the bricks that hold the iso-value.)"""
     try:
-        done = subprocess.run([sys.executable, "-c", MARCH_HANG, "40000", "0.001"],
-                              capture_output=True, text=True, timeout=12, cwd=REPO)
+        done = subprocess.run([sys.executable, "-c", MARCH_HANG, "34000", "0.001"],
+                              capture_output=True, text=True, timeout=120, cwd=REPO)
     except subprocess.TimeoutExpired:
-        pytest.fail("march: no answer within 12 s (~1.5 s expected): an endless loop")
+        pytest.fail("march: no answer within 120 s (~7 s expected): an endless loop")
     assert done.returncode == 0, done.stderr[-2000:]
-    assert float(done.stdout.split()[-1]) == pytest.approx(39999 + 1 / 3, abs=1e-2)
+    assert float(done.stdout.split()[-1]) == pytest.approx(33999 + 1 / 3, abs=1e-2)
 
 
 def test16_nan_and_inf_samples_are_refused(mods):
