@@ -14,24 +14,26 @@ What is asserted follows what each method and traversal claims:
   and exit values differ in sign; ``schwarze``: closed form, not numerically exact):
   no NaN, hits inside the cell's interval, exactness only where the method claims it
   (``linear`` and ``neubauer`` on fields linear along the ray); their failure rates are
-  printed (``pytest -s``) and tabulated in ``docs/robustness.md``;
+  printed (``pytest -s``) and tabulated in ``docs/robustness.md``, and their error and
+  hit/miss bounds are asserted in ``tests/test_error_bounds.py``;
 - every traversal but ``march`` (the study's stepping ray, which steps over crossing
   pairs by design) is an exact first-hit traversal: watertight, and bit-identical to
   ``dda``.
 
-Library bugs found while writing this file are strict ``xfail`` tests (``BUG:`` in the
-reason), each with a minimal reproduction:
+Library bugs found while writing this file were strict ``xfail`` tests; all are fixed
+and their tests pass unmarked, each with its minimal reproduction in the docstring:
 
-- test05 (and test04 close_pair / tangent): marmitt.refine stops short of the root
-  when it lies next to a derivative root (a close root pair, a near-double root);
-- test09: the refine bracket's 1e-4-cell margin lets hits land 1e-4 cells late;
+- test05 (and test04 close_pair / tangent): marmitt.refine stopped short of the root
+  when it lay next to a derivative root (a close root pair, a near-double root);
+- test09: the refine bracket's 1e-4-cell margin let hits land 1e-4 cells late;
 - test06 (and test04 values_1e-20 / values_1e20): marmitt's derivative discriminant
-  under/overflows in float32 for values ~1e-20 / ~1e19;
-- test14: a zero direction gets a finite bogus t (midpoint, linear, schwarze, march);
-- test15: the 'march' traversal never returns once a ray has run 2^24 steps (32768
+  under/overflowed in float32 for values ~1e-20 / ~1e19;
+- test14: a zero direction got a finite bogus t (midpoint, linear, schwarze, march);
+- test15: the 'march' traversal never returned once a ray had run 2^24 steps (32768
   cells at step 1e-3);
 - test17: grid-space directions shorter than ~1e-11 or longer than ~1e13 cells per unit;
-- test18: schwarze's hits depend on the world units (length of the grid direction);
+- test18: schwarze's hits depended on the world units (length of the grid direction);
+  what its closed form still moves (<= 3e-3 cells) is asserted there;
 - test21: self-intersection for cameras ~1e5 cells away (si.p rounding > spawn offset);
   spawned rays now offset by the hit's own error bound (bridge.spawn_ray).
 
@@ -61,9 +63,6 @@ EXACT = [m for m, cls in METHODS.items() if cls.exact]
 # Families where an inexact method claims exactness (module docs of cell/interpolation.py)
 CLAIMED_EXACT = {"linear": {"two_leading_zero"}, "neubauer": {"two_leading_zero"}}
 
-# (method, family) -> reason: known library bugs, reproduced minimally in test05/test06
-CELL_BUGS = {
-}
 # Fixed: marmitt.refine with 8 steps stopped short next to a derivative root (close
 # root pairs, tangents); it takes 12 now.
 # Fixed (their tests now pass unmarked): the derivative's discriminant under/overflowed
@@ -188,10 +187,7 @@ def test03_degenerate_cubics(method):
 def _cell_family_params():
     for key in R.CELL_FAMILIES:
         for m in METHODS:
-            marks = []
-            if (m, key) in CELL_BUGS and m in EXACT:
-                marks = [pytest.mark.xfail(strict=True, reason=CELL_BUGS[m, key])]
-            yield pytest.param(m, key, marks=marks, id=f"{m}-{key}")
+            yield pytest.param(m, key, id=f"{m}-{key}")
 
 
 _REFS = {}
@@ -326,9 +322,10 @@ def test08_roots_on_cell_faces_no_cracks(mods, traversal, kind):
     """Rays aimed at surface points on cell faces, on cell edges, and at nodes whose
     value is the iso-value (integer data): no pinholes, i.e. a root on a face shared by
     two cells is reported by one of them (the roots lie within the rays' float32
-    rounding, ~1e-7 .. 1e-6 cells, of the face). At vertices a few hits land 1e-4 cells
-    late (the margin bug, test09) or off the surface (the refine bug of test05, and
-    near-triple roots where float32 cannot do better)."""
+    rounding, ~1e-7 .. 1e-6 cells, of the face). At iso-valued vertices 3 of 1500 rays
+    hit a vertex the reference misses by a touch (the float32 field rounds it across:
+    reported "off surface", e.g. macrocell ray 677, reference inf); no hit is late
+    (test09)."""
     mi, dr, shape = mods
     values, iso, o, d = R.face_crack_cases(np.random.default_rng(7), kind, 1500)
     t = R.trace(R.make_iso(values, iso, traversal=traversal), o, d)
@@ -593,13 +590,11 @@ def test16_nan_and_inf_samples_are_refused(mods):
 
 
 def _direction_params():
-    bug = ("BUG: the cubic is built from the unnormalised grid-space direction: its "
-           "coefficients scale as |d|^3 .. |d| and under/overflow in float32 (depth "
-           "errors ~6e-3 cells at |d| 1e-12, wrong hits at 1e14), and "
-           "margin = 1e-4 / norm(d) is inf below |d| ~1e-19 (every ray misses)")
-    # Fixed by normalising the grid-space direction in the float64 ray setup: ``bug``
-    # describes what these cases did before
-    del bug
+    # Fixed by normalising the grid-space direction in the float64 ray setup. Before,
+    # the cubic was built from the unnormalised direction: its coefficients scaled as
+    # |d|^3 .. |d| and under/overflowed in float32 (depth errors ~6e-3 cells at |d|
+    # 1e-12, wrong hits at 1e14), and margin = 1e-4 / norm(d) was inf below |d| ~1e-19
+    # (every ray missed)
     for e in (-20, -15, -12, -10, 0, 10, 13, 14, 15):
         yield pytest.param(e, id=f"1e{e}")
 
@@ -621,27 +616,19 @@ def test17_direction_length(mods, exponent):
     assert_no_failures(s, f"|d| 1e{exponent}", o, d, t, t_ref)
 
 
-def _scale_invariance_params():
-    for m in METHODS:
-        for e in (-3, 3):
-            # Fixed: schwarze's eps compared coefficients of different degree, so at
-            # |d| = 1e-3 cubic cells were solved as quadratics (hits moved by up to 9.4
-            # cells); it now solves on the interval mapped to [0, 1]. What remains is
-            # the closed form's conditioning, the study's "unstable":
-            marks = [pytest.mark.xfail(strict=True, reason=(
-                "schwarze (by design): the closed-form solve is ill-conditioned, so the "
-                "float32 rounding differences of a rescaled ray move its hits by up to "
-                "3e-3 cells (hit/miss identical)"))] if m == "schwarze" else []
-            yield pytest.param(m, e, marks=marks, id=f"{m}-1e{e}")
-
-
-@pytest.mark.parametrize("method,exponent", list(_scale_invariance_params()))
+@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("exponent", [-3, 3])
 def test18_hits_do_not_depend_on_world_units(mods, method, exponent):
     """The same rays with grid-space directions 10^exponent times longer (a grid whose
     cells are 10^-exponent world units): the hits in cells are the same (hit/miss
-    identical, depth within 1e-4 cells; measured 2.5e-6 for every method but schwarze,
-    at 1e-6 .. 1e6). Minimal reproduction for schwarze: direction_scale_cases(rng(10),
-    -3, 2000) of the report, 4 hit/miss changes and a depth change of 9.4 cells."""
+    identical, depth within 1e-5 cells: measured max 2.3e-6 for every method but
+    schwarze). Fixed: schwarze's eps compared coefficients of different degree, so at
+    |d| = 1e-3 cubic cells were solved as quadratics (direction_scale_cases(rng(10),
+    -3, 2000) of the report: 4 hit/miss changes and a depth change of 9.4 cells); it
+    now solves on the interval mapped to [0, 1]. What remains is the closed form's
+    conditioning, the study's "unstable", and what schwarze claims is asserted: hit/miss
+    identical, depth within 5e-3 cells (docs/robustness.md: up to 3e-3; measured
+    2.96e-3 at 1e-3 and 4.2e-4 at 1e3, the margin for other CPUs' rounding)."""
     mi, dr, shape = mods
     rays = [R.direction_scale_cases(np.random.default_rng(10), e, 2000) for e in (0, exponent)]
     iso = R.make_iso(rays[0][0], rays[0][1], method)
@@ -651,7 +638,7 @@ def test18_hits_do_not_depend_on_world_units(mods, method, exponent):
     dt = np.abs(base[both] - scaled[both])
     print(f"{method} 1e{exponent}: {differ.sum()} hit/miss changes, max |dt| {dt.max():.3g}")
     assert differ.sum() == 0
-    assert dt.max() < 1e-4
+    assert dt.max() <= (5e-3 if method == "schwarze" else 1e-5)
 
 
 # ------------------------------------------------------------------ Whole images --------
