@@ -124,12 +124,15 @@ def test07_random_cells_against_dense_sampling(mods):
     o = rng.uniform(0, 1, (n, 3))
     d = rng.normal(size=(n, 3))
     t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0)
-    # Dense samples of the interpolant along each ray (float64)
+    # Dense samples of the interpolant along each ray (float64), 20 rays at a time:
+    # the (rays, samples, 8, 3) weights of all 400 at once took 2.3 GB
     ts = np.linspace(0, 1, 20001)
-    p = o[:, None] + ts[None, :, None] * d[:, None]
-    w = np.prod(np.where(CORNER_OFFSETS[None, None], p[:, :, None], 1 - p[:, :, None]), axis=3)
-    f = (w * c[:, None]).sum(axis=2)
-    sign = np.signbit(f)
+    sign = np.empty((n, len(ts)), dtype=bool)
+    for a in range(0, n, 20):
+        p = o[a:a + 20, None] + ts[None, :, None] * d[a:a + 20, None]
+        w = np.prod(np.where(CORNER_OFFSETS[None, None], p[:, :, None], 1 - p[:, :, None]),
+                    axis=3)
+        sign[a:a + 20] = np.signbit((w * c[a:a + 20, None]).sum(axis=2))
     change = np.argmax(sign[:, 1:] != sign[:, :1], axis=1)
     has = (sign[:, 1:] != sign[:, :1]).any(axis=1)
     # Every sampled crossing is found, no earlier than the sample before it
@@ -185,7 +188,9 @@ def test09b_midpoint_error_is_half_the_interval_at_most(mods):
     c, o, d, root, g = single_crossing_cells(500, 12)
     t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0, method="midpoint")
     assert np.all(t == 0.5)                   # the middle of [0, 1], whatever the root
-    assert np.abs(t - root).max() <= 0.5
+    # ... so the error is |root - 1/2|, up to the bound 1/2: the roots spread over the
+    # interval, and the bound is nearly reached
+    assert root.min() < 0.1 and root.max() > 0.9
 
 
 @pytest.mark.parametrize("method,finds", [

@@ -302,10 +302,9 @@ def test11_first_hit_world_matches_grid_rays():
         ow = og @ to_world[:3, :3].T + to_world[:3, 3]
         dw = dg @ to_world[:3, :3].T
         t_world = first_hit_world(vals, 0.5, ow, dw, to_grid)
-        o_back = ow @ to_grid[:3, :3].T + to_grid[:3, 3]
-        d_back = dw @ to_grid[:3, :3].T
-        assert np.array_equal(t_world, first_hit(vals, 0.5, o_back, d_back))
-        # The same t, up to the round-off of the round trip through world space.
+        # The same t as the grid rays, up to the round-off of the round trip through
+        # world space (an assert that first_hit_world equals first_hit on the rays it
+        # maps itself restated its implementation, and is gone)
         t_grid = first_hit(vals, 0.5, og, dg)
         both = np.isfinite(t_world) & np.isfinite(t_grid)
         assert np.array_equal(np.isfinite(t_world), np.isfinite(t_grid))

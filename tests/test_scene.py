@@ -92,7 +92,8 @@ def make_scene(mi, shapes, origin, target, width=48, height=48, fov=30.0,
 
 
 def stand_in(scene):
-    """The iso-surface's stand-in shape (its id is lost, see test_shape.py::test03)."""
+    """The iso-surface's stand-in shape, found by its ``isosurface`` attribute (it keeps
+    the scene id too, test_shape.py::test03)."""
     return [s for s in scene.shapes() if hasattr(s, "isosurface")][0]
 
 

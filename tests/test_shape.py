@@ -229,15 +229,17 @@ def test04_plane_field(mods, normals, traversal, brick):
     assert np.array_equal(hit[clear], inside[clear])
     assert hit.sum() > 1000
 
-    # Tolerance: |dt| <= 1e-6 * t (measured max 5.8e-8; t ~ 40 cells, so 4e-5 cells)
+    # Tolerance: |dt| <= 2.4e-7 * t, two float32 ulps of t (measured max 6e-8, half an
+    # ulp: t ~ 40 cells, so ~1e-5 cells)
     both = hit & inside
     rel = np.abs(t[both] - t_exp[both]) / t_exp[both]
     expected = -PLANE_N / np.linalg.norm(PLANE_N)
     ang = angle_deg(nrm[both], np.broadcast_to(expected, nrm[both].shape))
     print(f"plane {normals} {traversal} {brick}: |dt|/t max {rel.max():.3g}, "
           f"normals max {ang.max():.3g} deg")
-    assert rel.max() < 1e-6, f"relative hit error {rel.max():.3g}"
-    # Normal = -n/|n| (lower-value side), component-wise within 1e-5 (measured 1e-7)
+    assert rel.max() < 2.4e-7, f"relative hit error {rel.max():.3g}"
+    # Normal = -n/|n| (lower-value side), component-wise within 1e-5 (measured 7e-7 deg
+    # for exact normals, 7e-6 deg for grid normals: ~1.2e-7 per component)
     assert np.abs(nrm[both] - expected).max() < 1e-5
     assert np.allclose(np.linalg.norm(nrm[both], axis=1), 1, atol=1e-6)
 
@@ -286,7 +288,7 @@ def test05_plane_field_world_transform(mods):
     assert both.sum() > 500
     rel = np.abs(t[both] - t_exp[both]) / t_exp[both]
     print(f"plane, world transform: |dt|/t max {rel.max():.3g}")
-    assert rel.max() < 1e-6, f"relative hit error {rel.max():.3g}"
+    assert rel.max() < 2.4e-7, f"relative hit error {rel.max():.3g}"
     # World hit point on the plane
     assert np.abs(p[both] - (o[both] + t_exp[both, None] * d[both])).max() < 1e-3
     # World normal: -A^{-T} n, normalised
@@ -361,7 +363,7 @@ def test06_sphere_field(mods, sphere_field, normals, max_angle, traversal, brick
     # ---- Normals face the lower values, i.e. inwards, within a few degrees.
     # exact: the gradient of a trilinear cell is a forward difference located up to half
     # a cell off, per component <= 0.5 / r; three components: sqrt(3)/(2(R - sqrt 3))
-    # rad = 2.7 deg (measured 1.99). grid: central differences are O(h^2) (0.034 deg).
+    # rad = 2.7 deg (measured 1.92). grid: central differences are O(h^2) (0.032 deg).
     ang = angle_deg(nrm[hit], SPHERE_C - p[hit])
     print(f"sphere {normals} {traversal} {brick}: radial error in [{radial.min():.4g}, "
           f"{radial.max():.3g}] cells, normals max {ang.max():.3g} deg")
@@ -591,8 +593,9 @@ def test14_rays_from_inside_with_maxt(mods, brain):
         err = np.abs(t[both] - t_ref[both]) * np.linalg.norm(d[both], axis=1)   # cells
         print(f"inside {traversal}: |dt| p99 {np.percentile(err, 99):.3g}, "
               f"max {err.max():.3g} cells")
-        assert np.percentile(err, 99) < 1e-5
-        assert err.max() < 1e-5, f"{traversal}: {err.max():.3g} cells"   # measured 9.6e-7
+        # measured p99 7.3e-7, max 9.6e-7 cells; bounds about 3x and 4x that
+        assert np.percentile(err, 99) < 2e-6
+        assert err.max() < 4e-6, f"{traversal}: {err.max():.3g} cells"
 
 
 def test15_axis_aligned_rays(mods, brain):
@@ -618,7 +621,8 @@ def test15_axis_aligned_rays(mods, brain):
         t = trace(mi, iso, o, d)[0]
         assert np.array_equal(np.isfinite(t), np.isfinite(t_ref)), traversal
         both = np.isfinite(t)
-        assert np.abs(t[both] - t_ref[both]).max() < 1e-4      # measured 3.8e-6
+        # t is in cells here (unit directions): measured max 3.7e-6; bound 4x that
+        assert np.abs(t[both] - t_ref[both]).max() < 1.5e-5
 
 
 # ------------------------------------------------------------------ Kernel reuse --------
