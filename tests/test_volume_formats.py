@@ -10,6 +10,7 @@ what was found; "refused before allocating" is checked with ``tracemalloc``.
 """
 
 import builtins
+import importlib
 import re
 import struct
 import sys
@@ -25,9 +26,27 @@ from isomitsuba.volume.nifti import read_nifti, write_nifti
 from isomitsuba.volume.nrrd import read_nrrd
 from isomitsuba.volume.raw import parse_name, read_raw, write_raw
 
-nrrd = pytest.importorskip("nrrd")
-nib = pytest.importorskip("nibabel")
-pydicom = pytest.importorskip("pydicom")
+
+
+def optional(name):
+    """The optional library ``name``, or None where it is not installed: the tests that
+    need it are skipped one by one (``needs``), the others still run."""
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        return None
+
+
+nrrd, nib, pydicom = optional("nrrd"), optional("nibabel"), optional("pydicom")
+LIBRARIES = {"nrrd": nrrd, "nibabel": nib, "pydicom": pydicom}
+
+
+def needs(*names):
+    """Skip the test where one of the optional libraries ``names`` is missing."""
+    missing = [n for n in names if LIBRARIES[n] is None]
+    return pytest.mark.skipif(bool(missing), reason=f"optional {', '.join(missing)} "
+                                                   f"not installed")
+
 
 # A small allocation budget: far below what any absurd header claims.
 SMALL = 8 << 20
@@ -218,6 +237,7 @@ def test12_raw_too_few_samples(tmp_path):
 
 
 # ------------------------------------------------------------------ NRRD
+@needs("nrrd")
 @pytest.mark.parametrize("encoding", ["raw", "gzip", "bzip2", "ascii"])
 @pytest.mark.parametrize("dtype", ["uint8", "int16", ">u2", "float32", "<f8"])
 def test13_nrrd_encodings_and_types(tmp_path, encoding, dtype):
@@ -230,6 +250,7 @@ def test13_nrrd_encodings_and_types(tmp_path, encoding, dtype):
     assert v.data[3, 2, 1] == 321 % 200  # (Z, Y, X): node x=1, y=2, z=3
 
 
+@needs("nrrd")
 def test14_nrrd_space_directions_lps_to_ras(tmp_path):
     path = tmp_path / "lps.nrrd"
     directions = rotation_z(20) @ np.diag([0.5, 0.75, 2.0])  # columns = axis vectors
@@ -250,6 +271,7 @@ def test14_nrrd_space_directions_lps_to_ras(tmp_path):
     assert v.to_object is None and v.spacing == (1, 2, 3) and v.origin == tuple(origin)
 
 
+@needs("nrrd")
 def test15_nrrd_spacings_and_cell_centring(tmp_path):
     path = tmp_path / "s.nrrd"
     nrrd.write(str(path), ramp(), {"spacings": [0.5, 1.0, np.nan]}, index_order="C")
@@ -261,6 +283,7 @@ def test15_nrrd_spacings_and_cell_centring(tmp_path):
     assert v.origin == (0.25, 10.0, 21.0)
 
 
+@needs("nrrd")
 def test16_nrrd_channels(tmp_path):
     path = tmp_path / "rgb.nrrd"
     data = np.stack([ramp(), ramp() + 1000, ramp() + 2000], axis=-1)  # channel fastest
@@ -284,6 +307,7 @@ def test16_nrrd_channels(tmp_path):
         read_volume(path, channel=2)
 
 
+@needs("nrrd")
 def test17_nrrd_lying_headers(tmp_path):
     path = tmp_path / "l.nrrd"
     nrrd.write(str(path), ramp(), {"encoding": "raw"}, index_order="C")
@@ -316,6 +340,7 @@ def test17_nrrd_lying_headers(tmp_path):
         read_volume(path)
 
 
+@needs("nrrd")
 @pytest.mark.parametrize("encoding", ["raw", "gzip", "bzip2", "ascii"])
 def test18_nrrd_absurd_sizes_refused_before_allocating(tmp_path, encoding):
     path = tmp_path / "big.nrrd"
@@ -331,6 +356,7 @@ def test18_nrrd_absurd_sizes_refused_before_allocating(tmp_path, encoding):
     assert re.search(r"expected (1073741824 bytes|536870912 values)", str(err)), err
 
 
+@needs("nrrd")
 def test19_nrrd_detached_header(tmp_path):
     (tmp_path / "d.raw").write_bytes(ramp().astype("<i2").tobytes())
     header = tmp_path / "d.nhdr"
@@ -344,6 +370,7 @@ def test19_nrrd_detached_header(tmp_path):
         read_volume(header)
 
 
+@needs("nrrd")
 def test20_nrrd_missing_library(tmp_path, monkeypatch):
     path = tmp_path / "m.nrrd"
     nrrd.write(str(path), ramp(), {}, index_order="C")
@@ -366,6 +393,7 @@ def nifti_affine():
     return m
 
 
+@needs("nibabel")
 @pytest.mark.parametrize("name", ["r.nii", "r.nii.gz"])
 def test21_nifti_rotated_affine(tmp_path, name):
     path = tmp_path / name
@@ -382,6 +410,7 @@ def test21_nifti_rotated_affine(tmp_path, name):
     np.testing.assert_allclose(v.spacing, (0.8, 1.2, 2.5), rtol=1e-6)
 
 
+@needs("nibabel")
 def test22_nifti_scaling_types_round_trip(tmp_path):
     path = tmp_path / "s.nii"
     img = nib.Nifti1Image(ramp(dtype=np.uint8).transpose(2, 1, 0), np.diag([2, 2, 2, 1.0]))
@@ -401,6 +430,7 @@ def test22_nifti_scaling_types_round_trip(tmp_path):
     np.testing.assert_array_equal(read_volume(path).data, ramp())
 
 
+@needs("nibabel")
 def test23_nifti_4d(tmp_path):
     path = tmp_path / "t.nii"
     series = np.stack([ramp(), ramp() + 1000], axis=-1).transpose(2, 1, 0, 3)  # (i,j,k,t)
@@ -416,6 +446,7 @@ def test23_nifti_4d(tmp_path):
         read_volume(path)
 
 
+@needs("nibabel")
 def test24_nifti_lying_headers(tmp_path):
     path = tmp_path / "l.nii"
     nib.save(nib.Nifti1Image(ramp().transpose(2, 1, 0), np.eye(4)), str(path))
@@ -448,6 +479,7 @@ def test24_nifti_lying_headers(tmp_path):
         read_nifti(path)
 
 
+@needs("nibabel")
 def test25_nifti2_absurd_dims(tmp_path):
     path = tmp_path / "big.nii"
     nib.save(nib.Nifti2Image(ramp(dtype=np.uint8).transpose(2, 1, 0), np.eye(4)),
@@ -460,6 +492,7 @@ def test25_nifti2_absurd_dims(tmp_path):
     assert "more than the limit of 1073741824" in str(err)
 
 
+@needs("nibabel")
 def test26_nifti_nan_and_missing_library(tmp_path, monkeypatch):
     path = tmp_path / "n.nii"
     data = ramp(dtype=np.float32).transpose(2, 1, 0).copy()
@@ -474,6 +507,7 @@ def test26_nifti_nan_and_missing_library(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------ DICOM
+@needs("pydicom")
 def test27_dicom_shuffled_series(tmp_path):
     data = ramp()
     write_dicom_series(tmp_path, data, spacing=(0.5, 0.75, 2.5), origin=(10, 20, -30),
@@ -490,6 +524,7 @@ def test27_dicom_shuffled_series(tmp_path):
     np.testing.assert_array_equal(read_volume(tmp_path / "slice0003.dcm").data, data)
 
 
+@needs("pydicom")
 def test28_dicom_oblique_and_rescale(tmp_path):
     r, c = rotation_z(30)[:, 0], np.array([0, 0, -1.0])  # rows along a tilted x
     data = ramp() * 2
@@ -503,6 +538,7 @@ def test28_dicom_oblique_and_rescale(tmp_path):
                                [-lps[0], -lps[1], lps[2], 1], atol=1e-6)
 
 
+@needs("pydicom")
 def test29_dicom_inconsistent_series(tmp_path):
     write_dicom_series(tmp_path / "a", ramp(), series_uid="1.2.3")
     write_dicom_series(tmp_path / "b", ramp(ny=6), series_uid="1.2.3")
@@ -536,6 +572,7 @@ def test29_dicom_inconsistent_series(tmp_path):
         read_volume(tmp_path / "f")
 
 
+@needs("pydicom")
 def test30_dicom_hostile_files(tmp_path):
     paths = write_dicom_series(tmp_path, ramp())
     good = paths[1].read_bytes()
@@ -565,6 +602,7 @@ def test30_dicom_hostile_files(tmp_path):
         assert message in str(err)
 
 
+@needs("pydicom")
 def test31_dicom_missing_library(tmp_path, monkeypatch):
     write_dicom_series(tmp_path, ramp())
     hide_module(monkeypatch, "pydicom")
@@ -575,6 +613,7 @@ def test31_dicom_missing_library(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------ registry
+@needs("nibabel", "nrrd", "pydicom")
 def test32_registry_sniffs_content(tmp_path):
     from isomitsuba.volume.den import write_den
     from isomitsuba.volume.vol import write_vol
@@ -601,6 +640,7 @@ def test32_registry_sniffs_content(tmp_path):
         read_volume(tmp_path / "dicom-file.dat")
 
 
+@needs("nrrd")
 def test33_registry_options(tmp_path):
     path = tmp_path / "a.nrrd"
     nrrd.write(str(path), ramp(), {}, index_order="C")
@@ -618,6 +658,7 @@ def test33_registry_options(tmp_path):
     assert read_volume(path, channel=None, shape_xyz=None).shape_xyz == (6, 5, 4)
 
 
+@needs("nrrd")
 def test34_registry_wrong_extension_hint(tmp_path):
     path = tmp_path / "really-nrrd.vol"
     nrrd.write(str(tmp_path / "x.nrrd"), ramp(), {}, index_order="C")
@@ -627,6 +668,7 @@ def test34_registry_wrong_extension_hint(tmp_path):
         read_volume(path)
 
 
+@needs("nibabel")
 def test35_registry_geometry_override_keeps_directions(tmp_path):
     path = tmp_path / "r.nii"
     nib.save(nib.Nifti1Image(ramp().transpose(2, 1, 0), nifti_affine()), str(path))
@@ -638,6 +680,7 @@ def test35_registry_geometry_override_keeps_directions(tmp_path):
     np.testing.assert_array_equal(m[:3, 3], 0)
 
 
+@needs("nibabel", "nrrd", "pydicom")
 def test36_cli_info_reads_every_format(tmp_path, capsys):
     from isomitsuba.cli import main
     nrrd.write(str(tmp_path / "a.nrrd"), ramp(), {"spacings": [1, 2, 3]}, index_order="C")
@@ -652,6 +695,7 @@ def test36_cli_info_reads_every_format(tmp_path, capsys):
 
 
 
+@needs("nibabel")
 @pytest.mark.parametrize("mirror", [False, True])
 def test37_shape_placed_by_the_affine(tmp_path, mirror):
     """The isosurface shape puts a rotated (or mirrored) NIfTI where its affine says,
