@@ -613,7 +613,9 @@ def test33_registry_options(tmp_path):
         read_volume(path, colour=1)
     np.save(tmp_path / "a.npy", ramp())
     with pytest.raises(VolumeFormatError, match=r"channel do not apply to NumPy \.npy files "
-                                                r"\(channel: NRRD, NIfTI only\)"):
+                                                r"\(channel: NRRD, NIfTI, TIFF, MetaImage, "
+                                                r"nibabel \(MGH, MINC, Analyze, PAR/REC\) "
+                                                r"only\)"):
         read_volume(tmp_path / "a.npy", channel=0)
     assert read_volume(path, channel=None, shape_xyz=None).shape_xyz == (6, 5, 4)
 

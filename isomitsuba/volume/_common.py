@@ -168,3 +168,21 @@ def no_channels(path, channel, what: str) -> None:
         raise VolumeDataError(
             f"{path}: channel {channel} requested, but {what} is a single scalar field "
             f"(only channel 0 exists)")
+
+
+def drop_size1(path, shape, what: str, spatial: int = 3) -> tuple[int, ...]:
+    """``shape`` without its size-1 axes, the leading ones first, until ``spatial``
+    remain (as NIfTI's size-1 t axis is dropped); more axes left is an error."""
+    kept = [int(n) for n in shape]
+    while len(kept) > spatial and 1 in kept:
+        kept.remove(1)
+    if len(kept) != spatial:
+        raise VolumeDataError(
+            f"{path}: expected a {spatial}-D {what}, found {len(shape)}-D with shape "
+            f"{tuple(shape)} (size-1 axes beyond {spatial} are dropped)")
+    return tuple(kept)
+
+
+def library_error(path, what: str, error: Exception) -> VolumeFormatError:
+    """A library's refusal of a file, as one :class:`VolumeFormatError` naming it."""
+    return VolumeFormatError(f"{path}: unreadable {what}: {type(error).__name__}: {error}")

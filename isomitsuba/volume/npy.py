@@ -15,6 +15,7 @@ import tokenize
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
+from ._common import drop_size1
 from .volume import MAX_SAMPLES, Volume
 
 MAGIC = np.lib.format.MAGIC_PREFIX
@@ -51,6 +52,30 @@ def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
     return shape, dtype, head.tell()
 
 
+def check_header(path, shape, dtype) -> tuple[int, ...]:
+    """Refuse a ``.npy`` header from its dtype and shape alone (before any data):
+    returns the 3-D (Z, Y, X) shape, size-1 axes beyond three dropped."""
+    if dtype.hasobject:
+        raise VolumeFormatError(
+            f"{path}: .npy file holds Python objects (dtype {dtype}); isomitsuba never "
+            f"unpickles: expected a numeric array")
+    if dtype.kind not in "biuf":
+        raise VolumeFormatError(
+            f"{path}: unsupported .npy dtype {dtype}: expected bool, integer or float")
+    # Size-1 axes beyond three are dropped (as NIfTI's and NRRD's readers do), the
+    # leading ones first: (1, Z, Y, X) and (Z, Y, X, 1) are 3-D volumes
+    if min(shape, default=0) < 0:
+        raise VolumeFormatError(
+            f"{path}: invalid .npy shape {shape}: expected non-negative dimensions")
+    spatial = drop_size1(path, shape, "array in (Z, Y, X) order")
+    count = int(np.prod(shape, dtype=object))  # exact: no int64 overflow
+    if count > MAX_SAMPLES:
+        raise VolumeDataError(
+            f"{path}: volume of {count} samples (shape {shape}) exceeds the limit of "
+            f"{MAX_SAMPLES}; crop or downsample it first")
+    return spatial
+
+
 def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) -> Volume:
     """Read a 3-D (Z, Y, X) numeric array from a ``.npy`` file into a :class:`Volume`.
 
@@ -62,30 +87,8 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
         size = os.fstat(f.fileno()).st_size
 
     # ---------------- Refuse from the header alone, before mapping anything
-    if dtype.hasobject:
-        raise VolumeFormatError(
-            f"{path}: .npy file holds Python objects (dtype {dtype}); isomitsuba never "
-            f"unpickles: expected a numeric array")
-    if dtype.kind not in "biuf":
-        raise VolumeFormatError(
-            f"{path}: unsupported .npy dtype {dtype}: expected bool, integer or float")
-    # Size-1 axes beyond three are dropped (as NIfTI's and NRRD's readers do), the
-    # leading ones first: (1, Z, Y, X) and (Z, Y, X, 1) are 3-D volumes
-    spatial = list(shape)
-    while len(spatial) > 3 and 1 in spatial:
-        spatial.remove(1)
-    if len(spatial) != 3:
-        raise VolumeDataError(
-            f"{path}: expected a 3-D array in (Z, Y, X) order, found {len(shape)}-D "
-            f"with shape {shape} (size-1 axes beyond three are dropped)")
-    if min(shape) < 0:
-        raise VolumeFormatError(
-            f"{path}: invalid .npy shape {shape}: expected non-negative dimensions")
-    count = int(np.prod(shape, dtype=object))  # exact: no int64 overflow
-    if count > MAX_SAMPLES:
-        raise VolumeDataError(
-            f"{path}: volume of {count} samples (shape {shape}) exceeds the limit of "
-            f"{MAX_SAMPLES}; crop or downsample it first")
+    spatial = check_header(path, shape, dtype)
+    count = int(np.prod(shape, dtype=object))
     expected = offset + count * dtype.itemsize
     if size < expected:  # trailing bytes are tolerated, as np.load does
         raise VolumeFormatError(

@@ -4,7 +4,8 @@ The shape (``mi.Properties`` from XML, or a dict), ``isomitsuba info`` and
 :func:`isomitsuba.autoscene.volume_scene` read a volume from the same parameters,
 spelled alike everywhere (XML, Python, and ``--NAME`` on the command line):
 
-- ``filename`` (a file, a DICOM folder or a data-set name, found by
+- ``filename`` (a file, a DICOM folder, a data-set name, or ``FILE:PART`` for one array
+  of an ``.npz`` or one dataset of an HDF5 file; found by
   :func:`isomitsuba.data.resolve_data_file`) or ``data`` (a (Z, Y, X) tensor);
 - ``spacing``: one number or ``X,Y,Z`` (a vector, a list or a string ``"1,1,2"``);
 - ``dims`` (``"X,Y,Z"`` or ``"XxYxZ"``), ``dtype``, ``byteorder``: raw files;
@@ -19,6 +20,7 @@ Importing this module needs no Mitsuba variant.
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 
@@ -59,6 +61,14 @@ def _numbers(name: str, value, count: int, kind=float) -> tuple:
     return tuple(kind(v) for v in values)
 
 
+def _resolve(name: str) -> str:
+    """The file's path, found like a scene's files; a ``FILE:PART`` suffix kept."""
+    if ":" in name and not Path(name).exists():
+        base, _, part = name.partition(":")
+        return f"{resolve_data_file(base)}:{part}"
+    return resolve_data_file(name)
+
+
 def load_volume(props) -> Volume:
     """The :class:`Volume` an ``isosurface`` description (``mi.Properties`` or a dict)
     names: ``filename`` read with the reader parameters, or ``data``, with ``spacing``."""
@@ -74,7 +84,7 @@ def load_volume(props) -> Volume:
         dims = get(props, "dims")
         channel = get(props, "channel")
         volume = read_volume(
-            resolve_data_file(str(filename)), spacing=spacing, nan=nan,
+            _resolve(str(filename)), spacing=spacing, nan=nan,
             dims=None if dims is None else _numbers("dims", dims, 3, int),
             dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
             channel=None if channel is None else _numbers("channel", channel, 1, int)[0])

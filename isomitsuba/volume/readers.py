@@ -32,6 +32,11 @@ from ..errors import VolumeFormatError
 from ._common import MissingReaderError
 from .den import HEADER_SIZE as DEN_HEADER_SIZE, read_den
 from .dicom import read_dicom, sniff as sniff_dicom
+from .hdf5 import MAGIC as HDF5_MAGIC, read_hdf5
+from .metaimage import read_metaimage
+from .nibabel_formats import EXTENSIONS as NIBABEL_EXTENSIONS, read_nibabel
+from .npz import read_npz
+from .tiff import MAGICS as TIFF_MAGICS, read_tiff
 from .nifti import read_nifti, sniff as sniff_nifti
 from .npy import MAGIC as NPY_MAGIC, read_npy
 from .nrrd import MAGIC as NRRD_MAGIC, read_nrrd
@@ -66,6 +71,7 @@ class Format:
     sniff: Callable[[bytes, int], bool] | None  # (first bytes, file size) -> is it?
     options: tuple[str, ...] = ()              # keyword options the reader takes
     extra: str | None = None                   # pip extra with its library
+    members: bool = False                      # FILE:MEMBER names a part (reader's member=)
 
 
 FORMATS: tuple[Format, ...] = (
@@ -80,6 +86,16 @@ FORMATS: tuple[Format, ...] = (
            extra="dicom"),
     Format("VolPack .den", read_den, (".den",), _sniff_den),
     Format("raw", read_raw, (".raw",), None, options=("dims", "dtype", "byteorder")),
+    Format("NumPy .npz", read_npz, (".npz",), None, members=True),
+    Format("HDF5", read_hdf5, (".h5", ".hdf5", ".hdf", ".he5"),
+           lambda h, n: h.startswith(HDF5_MAGIC), extra="hdf5", members=True),
+    Format("TIFF", read_tiff, (".tif", ".tiff"), lambda h, n: h[:4] in TIFF_MAGICS,
+           options=("channel",), extra="tiff"),
+    Format("MetaImage", read_metaimage, (".mha", ".mhd"),
+           lambda h, n: h.lstrip().startswith((b"ObjectType", b"NDims")),
+           options=("channel",), extra="itk"),
+    Format("nibabel (MGH, MINC, Analyze, PAR/REC)", read_nibabel, NIBABEL_EXTENSIONS,
+           None, options=("channel",), extra="nifti"),
 )
 _BY_NAME = {f.name: f for f in FORMATS}
 DICOM = _BY_NAME["DICOM"]
@@ -117,7 +133,7 @@ def format_of(path: str | os.PathLike, options=()) -> Format:
     Raises FileNotFoundError for a missing path, :class:`VolumeFormatError` when
     neither the extension nor the content tells.
     """
-    path = Path(path)
+    path, _ = split_member(path)
     if path.is_dir():
         return DICOM
     fmt = _by_extension(path)
@@ -160,9 +176,16 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
             f"{path}: unknown read_volume option(s) {', '.join(unknown)}; valid: "
             f"{', '.join(OPTIONS)}")
     fmt = format_of(path, options)
+    path, member = split_member(path)
+    if member is not None:
+        if not fmt.members:
+            raise VolumeFormatError(
+                f"{path}: {fmt.name} files have no parts to name (':{member}'); FILE:PART "
+                f"works for {', '.join(f.name for f in FORMATS if f.members)}")
+        options["member"] = member
     spacing, origin = options.pop("spacing", None), options.pop("origin", None)
     nan = options.pop("nan", None)
-    refused = sorted(set(options) - set(fmt.options))
+    refused = sorted(set(options) - set(fmt.options) - {"member"})
     if refused:
         users = {o: [f.name for f in FORMATS if o in f.options] for o in refused}
         raise VolumeFormatError(
@@ -178,6 +201,18 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
             raise
         raise VolumeFormatError(f"{e} ({hint})") from e
     return volume.with_geometry(spacing=spacing, origin=origin)
+
+
+def split_member(path) -> tuple[Path, str | None]:
+    """``(file, part)`` of ``FILE:PART`` (``scan.h5:/group/data``, ``arrays.npz:ct``)
+    when ``FILE`` exists and the whole does not; else ``(path, None)``."""
+    path = Path(path)
+    text = str(path)
+    if not path.exists() and ":" in text:
+        base, member = text.split(":", 1)
+        if member and Path(base).is_file():
+            return Path(base), member
+    return path, None
 
 
 def _content_hint(path, fmt: Format) -> str | None:
