@@ -1,12 +1,18 @@
-"""DICOM series: a folder of single-frame image slices, read with pydicom.
+"""DICOM series: single-frame image slices, read with pydicom.
 
-What is read: every file in the folder (not its sub-folders) that is a DICOM Part-10
-file (``DICM`` at byte 128) holding pixel data; others (``DICOMDIR``, notes, ...) are
-skipped. Given a single file instead of a folder, the files of the same folder with
-its ``SeriesInstanceUID`` are read. Uncompressed transfer syntaxes only (implicit or
-explicit VR little endian, explicit VR big endian); compressed or deflated files are
-refused with a message, as are multi-frame files and colour (``SamplesPerPixel > 1``)
-images.
+What is read: given a folder, every file in it **and its sub-folders** (a nested export
+tree) that is a DICOM Part-10 file (``DICM`` at byte 128) holding pixel data; others
+(``DICOMDIR``, notes, ...) are skipped. The files are grouped by
+``SeriesInstanceUID``: one series is read; a folder holding several is refused with
+each series listed (UID, description, one of its files). Given a single file, the
+files of its folder with the same ``SeriesInstanceUID`` are read and **files of other
+series are ignored**, compressed ones included (their data sets are parsed for the
+UID, their pixel data never decoded). The chosen series must use an uncompressed
+transfer syntax (implicit or explicit VR little endian, explicit VR big endian);
+compressed ones are refused with a message, as are a deflated data set in any file
+(it is not inflated to read its UID), multi-frame files, colour
+(``SamplesPerPixel > 1``) images and Siemens MOSAIC images (several slices tiled in
+one image: not un-tiled here; convert them to NIfTI with dcm2niix).
 
 Slice order and geometry (all in DICOM patient coordinates, LPS millimetres, then
 converted to **RAS+**, the frame shared with the NIfTI and NRRD readers):
@@ -45,6 +51,10 @@ MAGIC = b"DICM"
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 # Relative tolerance on orientation, pixel spacing and slice spacing consistency.
 TOLERANCE = 1e-2
+_DEFLATED = ("1.2.840.10008.1.2.1.99",)
+# Files looked at in a folder tree at most (a DICOM export of a whole archive is not
+# a volume); more is refused with the count
+MAX_FILES = 100_000
 _UNCOMPRESSED = {"1.2.840.10008.1.2": "Implicit VR Little Endian",
                  "1.2.840.10008.1.2.1": "Explicit VR Little Endian",
                  "1.2.840.10008.1.2.2": "Explicit VR Big Endian"}
@@ -89,16 +99,40 @@ def _floats(path, ds, keyword: str, n: int) -> np.ndarray:
     return arr
 
 
-def _read_slice(pydicom, path: Path) -> _Slice | None:
-    """Parse one file (from memory: a lying element length cannot allocate more than
-    the file); None if it is not a DICOM image."""
+@dataclass
+class _File:
+    """A parsed DICOM image file, before the checks of its series."""
+
+    path: Path
+    dataset: object
+    syntax: str
+    series: str
+    description: str
+
+
+def _syntax_error(pydicom, path, syntax: str) -> VolumeFormatError:
+    try:
+        name = pydicom.uid.UID(syntax).name
+    except Exception:  # noqa: BLE001 (a malformed UID: just echo it)
+        name = "unknown"
+    return VolumeFormatError(
+        f"{path}: DICOM transfer syntax {syntax} ({name}) is not supported: "
+        f"expected an uncompressed one ({', '.join(_UNCOMPRESSED.values())}); "
+        f"decompress the series first (e.g. gdcmconv --raw, dcmdjpeg)")
+
+
+def _parse(pydicom, path: Path) -> _File | None:
+    """Parse one file's data set (from memory: a lying element length cannot allocate
+    more than the file); None if it is not a DICOM image. Compressed pixel data stay
+    encapsulated bytes (nothing is decoded), so files of other series may be
+    compressed; a deflated data set is refused before anything is inflated."""
     with open(path, "rb") as f:
         if not sniff(f.read(PREAMBLE + len(MAGIC))):
             return None
     blob = path.read_bytes()
     from pydicom import filereader
     try:
-        # ---------------- File meta first: refuse compression before inflating anything
+        # ---------------- File meta first: a deflated data set is not inflated
         buf = io.BytesIO(blob)
         filereader.read_preamble(buf, False)
         meta = filereader._read_file_meta_info(buf)
@@ -107,20 +141,45 @@ def _read_slice(pydicom, path: Path) -> _Slice | None:
             raise VolumeFormatError(
                 f"{path}: DICOM file meta lacks TransferSyntaxUID (0002,0010): cannot "
                 f"tell how the data set is encoded")
-        if syntax not in _UNCOMPRESSED:
-            try:
-                name = pydicom.uid.UID(syntax).name
-            except Exception:  # noqa: BLE001 (a malformed UID: just echo it)
-                name = "unknown"
-            raise VolumeFormatError(
-                f"{path}: DICOM transfer syntax {syntax} ({name}) is not supported: "
-                f"expected an uncompressed one ({', '.join(_UNCOMPRESSED.values())}); "
-                f"decompress the series first (e.g. gdcmconv --raw, dcmdjpeg)")
+        if syntax in _DEFLATED:
+            raise _syntax_error(pydicom, path, syntax)
         ds = pydicom.dcmread(io.BytesIO(blob))
         if "PixelData" not in ds:
             return None
+        return _File(path, ds, syntax, str(ds.get("SeriesInstanceUID", "")),
+                     str(ds.get("SeriesDescription", "")))
+    except VolumeFormatError:
+        raise
+    except Exception as e:  # noqa: BLE001 -- pydicom on hostile bytes: anything
+        raise VolumeFormatError(f"{path}: unreadable DICOM file: "
+                                f"{type(e).__name__}: {e}") from e
+
+
+def _mosaic_slices(ds) -> int:
+    """Slices tiled in a Siemens MOSAIC image (0: not a mosaic)."""
+    kinds = [str(v).upper() for v in (ds.get("ImageType") or [])]
+    count = ds.get((0x0019, 0x100A))
+    if "MOSAIC" in kinds or count is not None:
+        try:
+            return max(int(count.value), 2) if count is not None else 2
+        except (TypeError, ValueError):
+            return 2
+    return 0
+
+
+def _read_slice(pydicom, file: _File) -> _Slice:
+    """Check one image of the chosen series; what it contributes to the volume."""
+    path, ds, syntax = file.path, file.dataset, file.syntax
+    if syntax not in _UNCOMPRESSED:
+        raise _syntax_error(pydicom, path, syntax)
+    mosaic = _mosaic_slices(ds)
+    if mosaic:
+        raise VolumeFormatError(
+            f"{path}: Siemens MOSAIC image ({mosaic if mosaic > 2 else 'several'} slices "
+            f"tiled in one {ds.get('Columns')} x {ds.get('Rows')} image) is not un-tiled "
+            f"by isomitsuba: convert it first (e.g. dcm2niix) and read the NIfTI")
+    try:
         info = dict(
-            series=str(ds.get("SeriesInstanceUID", "")),
             rows=int(ds.Rows), columns=int(ds.Columns),
             samples=int(ds.get("SamplesPerPixel", 1)),
             frames=int(ds.get("NumberOfFrames", 1) or 1),
@@ -170,17 +229,48 @@ def _read_slice(pydicom, path: Path) -> _Slice | None:
     if not np.all(pixel_spacing > 0):
         raise VolumeFormatError(
             f"{path}: DICOM PixelSpacing must be positive, found {pixel_spacing.tolist()}")
-    return _Slice(path=path, dataset=ds, series=info["series"], rows=info["rows"],
+    return _Slice(path=path, dataset=ds, series=file.series, rows=info["rows"],
                   columns=info["columns"], orientation=orientation, position=position,
                   pixel_spacing=pixel_spacing, slope=info["slope"],
                   intercept=info["intercept"])
 
 
 def _files(path: Path) -> tuple[list[Path], Path | None]:
-    """The candidate files and, for a single-file argument, that file."""
-    if path.is_dir():
-        return sorted(p for p in path.iterdir() if p.is_file()), None
-    return sorted(p for p in path.parent.iterdir() if p.is_file()), path
+    """The candidate files and, for a single-file argument, that file: a folder's
+    whole tree (sorted, symbolic links to folders not followed), or the folder of a
+    single file (its siblings)."""
+    if not path.is_dir():
+        return sorted(p for p in path.parent.iterdir() if p.is_file()), path
+    found = []
+    for root, dirs, names in os.walk(path):
+        dirs.sort()
+        found += [Path(root) / n for n in sorted(names)]
+        if len(found) > MAX_FILES:
+            raise VolumeFormatError(
+                f"{path}: more than {MAX_FILES} files under this folder: give the "
+                f"folder of one series (or one file of it)")
+    return [p for p in found if p.is_file()], None
+
+
+def _choose_series(path, files: list[_File], chosen: _File | None) -> list[_File]:
+    """The files of one series: the chosen file's, or the folder's only one; several
+    series without a choice are refused with each series listed."""
+    if chosen is not None:
+        return [chosen] + [f for f in files if f is not chosen and f.series == chosen.series]
+    series = sorted({f.series for f in files})
+    if len(series) <= 1:
+        return files
+    counts = ", ".join(f"{u or '(none)'}: {sum(f.series == u for f in files)} files"
+                       for u in series)
+    listing = "; ".join(
+        f"{u or '(no SeriesInstanceUID)'}"
+        + (f" ({desc})" if (desc := next(f.description for f in files if f.series == u))
+           else "")
+        + f" e.g. {next(f.path for f in files if f.series == u)}" for u in series)
+    raise VolumeDataError(
+        f"{path}: folder holds {len(series)} DICOM series ({counts}); expected one: "
+        f"give one file of the series you want (its series is read, the others are "
+        f"ignored): {listing}")
 
 
 def _check_consistent(path, slices: list[_Slice]) -> None:
@@ -236,29 +326,48 @@ def read_dicom(path: str | os.PathLike, *, nan=None) -> Volume:
     files, chosen = _files(path)
     with warnings.catch_warnings():  # pydicom warns on every oddity of hostile files
         warnings.simplefilter("ignore")
+        own = None
         if chosen is not None:
-            own = _read_slice(pydicom, chosen)
+            own = _parse(pydicom, chosen)
             if own is None:
                 raise VolumeFormatError(
                     f"{path}: not a DICOM image: expected 'DICM' at byte {PREAMBLE} "
                     f"and pixel data")
-            slices = [own] + [s for s in (_read_slice(pydicom, p) for p in files
-                                          if p != chosen) if s and s.series == own.series]
-        else:
-            slices = [s for s in (_read_slice(pydicom, p) for p in files) if s]
+        # Other files that cannot be parsed (deflated, corrupt) are skipped: they may
+        # belong to other series; errors below name them, in case one was a slice
+        parsed, skipped = [] if own is None else [own], []
+        for p in files:
+            if p == chosen:
+                continue
+            try:
+                f = _parse(pydicom, p)
+            except VolumeFormatError as e:
+                skipped.append(e)
+                continue
+            if f is not None:
+                parsed.append(f)
+    try:
+        return _read_series(pydicom, path, files, parsed, own, nan)
+    except (VolumeFormatError, VolumeDataError) as e:
+        if not skipped:
+            raise
+        raise type(e)(f"{e} ({len(skipped)} other file(s) could not be read and were "
+                      f"skipped, e.g. {skipped[0]})") from e
 
-    # ---------------- One series, consistent
-    if not slices:
+
+def _read_series(pydicom, path, files, parsed: list[_File], own: _File | None,
+                 nan) -> Volume:
+    """The volume of one series among the parsed files (see :func:`read_dicom`)."""
+    # ---------------- One series (others ignored), each of its images checked
+    if not parsed:
         raise VolumeFormatError(
-            f"{path}: no DICOM image slices found among {len(files)} files (expected "
-            f"Part-10 files, 'DICM' at byte {PREAMBLE}, with pixel data)")
-    series = sorted({s.series for s in slices})
-    if len(series) > 1:
-        counts = ", ".join(f"{u or '(none)'}: {sum(s.series == u for s in slices)} files"
-                           for u in series)
-        raise VolumeDataError(
-            f"{path}: folder holds {len(series)} DICOM series ({counts}); expected one: "
-            f"give one file of the series you want, or separate them into folders")
+            f"{path}: no DICOM image slices found among {len(files)} files"
+            + (" (searched the folder and its sub-folders)" if own is None else "")
+            + f" (expected Part-10 files, 'DICM' at byte {PREAMBLE}, with pixel data)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        slices = [_read_slice(pydicom, f) for f in _choose_series(path, parsed, own)]
+
     if len(slices) < 2:
         raise VolumeDataError(
             f"{path}: DICOM series has {len(slices)} slice: expected at least 2 (a "
