@@ -78,11 +78,13 @@ def test04_tiff_imagej_and_ome_spacing(tmp_path):
     np.testing.assert_array_equal(read_volume(tmp_path / "c.tif", channel=1).data,
                                   ramp() * 2)
     (tmp_path / "bad.tif").write_bytes(b"II*\x00" + bytes(20))
-    with pytest.raises(VolumeFormatError, match=r"unreadable TIFF"):
+    with pytest.raises(VolumeFormatError, match=r"unreadable TIFF|holds no image series"):
         read_volume(tmp_path / "bad.tif")
 
 
 def test05_metaimage_lps_to_ras(tmp_path):
+    """SimpleITK writes, isomitsuba's own parser reads (module docstring of
+    isomitsuba/volume/metaimage.py: SimpleITK crashed on hostile headers)."""
     sitk = pytest.importorskip("SimpleITK")
     img = sitk.GetImageFromArray(ramp().astype(np.int16))
     img.SetSpacing((0.5, 0.6, 2.0))
@@ -97,8 +99,9 @@ def test05_metaimage_lps_to_ras(tmp_path):
         np.testing.assert_allclose(v.grid_to_object() @ [5, 4, 3, 1],
                                    [-lps[0], -lps[1], lps[2], 1])
         assert v.frame == "RAS"
-    (tmp_path / "bad.mha").write_text("ObjectType = Image\nNDims = 3\nDimSize = 9 9\n")
-    with pytest.raises(VolumeFormatError, match=r"unreadable MetaImage"):
+    (tmp_path / "bad.mha").write_text("ObjectType = Image\nNDims = 3\nDimSize = 9 9\n"
+                                      "ElementType = MET_UCHAR\nElementDataFile = LOCAL\n")
+    with pytest.raises(VolumeFormatError, match=r"DimSize must be 3 finite numbers"):
         read_volume(tmp_path / "bad.mha")
 
 
@@ -126,3 +129,58 @@ def test06_mgz_and_nibabel_test_data(tmp_path):
     if os.path.exists(hdr) and not os.path.exists(hdr[:-4] + ".img"):
         with pytest.raises(VolumeFormatError, match=r"unreadable image data.*analyze\.img"):
             read_volume(hdr)
+
+
+def test07_metaimage_against_simpleitk(tmp_path):
+    """Our parser against SimpleITK's reader on files SimpleITK writes: compressed,
+    rotated, big-endian-free, two components; same samples and the same physical
+    point of a node (LPS, converted to RAS)."""
+    sitk = pytest.importorskip("SimpleITK")
+    rng = np.random.default_rng(7)
+    for k, (compress, components) in enumerate([(False, 1), (True, 1), (False, 2)]):
+        arr = rng.integers(-500, 500, size=(4, 5, 6) + ((components,) if components > 1
+                                                          else ())).astype(np.int16)
+        img = sitk.GetImageFromArray(arr, isVector=components > 1)
+        img.SetSpacing((0.5, 0.6, 2.0))
+        img.SetOrigin((10.0, -20.0, 30.0))
+        c, s_ = np.cos(0.4), np.sin(0.4)
+        img.SetDirection((c, -s_, 0.0, s_, c, 0.0, 0.0, 0.0, 1.0))
+        for ext in (".mha", ".mhd"):
+            path = tmp_path / f"m{k}{ext}"
+            sitk.WriteImage(img, str(path), compress)
+            v = read_volume(path, channel=1 if components > 1 else None)
+            expected = arr[..., 1] if components > 1 else arr
+            np.testing.assert_array_equal(v.data, expected)
+            lps = np.array(img.TransformIndexToPhysicalPoint((5, 4, 3)))
+            np.testing.assert_allclose(v.grid_to_object() @ [5, 4, 3, 1],
+                                       [-lps[0], -lps[1], lps[2], 1], atol=1e-9)
+
+
+def test08_metaimage_hostile_headers(tmp_path):
+    """Refused with the reason, before allocating: lying sizes, absurd dimensions,
+    unknown types, ASCII data, slice lists, a missing data file, a bomb."""
+    import zlib
+    base = ("ObjectType = Image\nNDims = 3\nDimSize = 6 5 4\nElementType = MET_SHORT\n"
+            "ElementDataFile = LOCAL\n")
+    cases = [
+        (base, bytes(100), r"truncated MetaImage data .*expected 240 bytes, found 100"),
+        (base, bytes(300), r"60 bytes too long"),
+        (base.replace("6 5 4", "65536 65536 65536"), b"", r"give 281474976710656 "
+                                                          r"samples, more than the limit"),
+        (base.replace("MET_SHORT", "MET_STRING"), bytes(240), r"unsupported MetaImage "
+                                                              r"ElementType 'MET_STRING'"),
+        (base.replace("6 5 4", "6 5"), bytes(240), r"DimSize must be 3 finite numbers"),
+        (base.replace("NDims = 3", "NDims = 2"), bytes(240), r"expected a 3-D MetaImage"),
+        (base.replace("LOCAL", "LIST"), b"", r"one file per slice"),
+        (base.replace("LOCAL", "slice%03d.raw 0 3 1"), b"", r"one file per slice"),
+        (base.replace("LOCAL", "missing.raw"), b"", r"data file .*missing\.raw not found"),
+        ("BinaryData = False\n" + base, bytes(240), r"ASCII MetaImage data"),
+        ("ObjectType = Image\nNDims = 3\n", b"", r"without ElementDataFile"),
+        ("CompressedData = True\n" + base,
+         zlib.compress(bytes(10 ** 7)), r"decompressed MetaImage data .* 240 bytes"),
+    ]
+    for k, (header, data, message) in enumerate(cases):
+        path = tmp_path / f"h{k}.mha"
+        path.write_bytes(header.encode() + data)
+        with pytest.raises(IsoError, match=message):
+            read_volume(path)

@@ -36,7 +36,7 @@ def test_seeds_are_valid(targets, tmp_path):
             workdir = tmp_path / target.name
             path = workdir / target.filename
             path.parent.mkdir(parents=True, exist_ok=True)
-            read_path = target.setup(path.parent) if target.setup else path
+            read_path = (target.setup(path.parent) or path) if target.setup else path
             path.write_bytes(seed)
             v = read_volume(read_path, **target.options)
             assert v.shape_xyz == (5, 4, 3), target.name

@@ -61,7 +61,8 @@ class Target:
     filename: str
     compressed: bool = False
     options: dict = field(default_factory=dict)
-    setup: object = None             # setup(workdir) -> folder to read (DICOM), or None
+    setup: object = None             # setup(workdir) -> folder to read (DICOM) or None
+                                     # (read the file), after writing companion files
     seeds: tuple = ()                # alternative seeds (the "sniff" target)
 
 
@@ -152,10 +153,87 @@ def build_targets(workdir: str | os.PathLike) -> dict[str, Target]:
         seed = paths[-1].read_bytes()
         t["dicom"] = Target("dicom", seed, len(seed) - data[0].nbytes, "series/last.dcm",
                             setup=setup)
+    t.update(_library_targets(workdir, data))
     # Content sniffing: any seed, under a name that says nothing
-    sniffable = ("den", "vol", "npy", "nrrd-raw", "nifti", "nifti2")
+    sniffable = ("den", "vol", "npy", "nrrd-raw", "nifti", "nifti2", "hdf5", "tiff",
+                 "metaimage")
     t["sniff"] = Target("sniff", t["npy"].seed, 128, "f.dat",
                         seeds=tuple(t[n].seed for n in sniffable if n in t))
+    return t
+
+
+def _companion(files: dict):
+    """A ``setup`` that writes fixed companion files (a data file beside a header)."""
+    def setup(folder):
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, blob in files.items():
+            (folder / name).write_bytes(blob)
+        return None
+    return setup
+
+
+def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
+    """Targets of the readers of issue 14 (.npz, HDF5, TIFF, MetaImage, nibabel's MGH /
+    Analyze), each only where its library is installed."""
+    t = {}
+    npz = {"plain": np.savez, "compressed": np.savez_compressed}
+    for kind, save in npz.items():
+        name = "npz" if kind == "plain" else "npz-compressed"
+        t[name] = Target(name, _bytes_of(lambda p: save(p, v=data.astype("<i2")), ".npz",
+                                         workdir), 160, "f.npz",
+                         compressed=kind == "compressed")
+    try:
+        import h5py
+    except ImportError:
+        h5py = None
+    if h5py is not None:
+        def write_h5(p):
+            with h5py.File(p, "w") as f:
+                f.create_dataset("v", data=data.astype("<i2")).attrs["spacing"] = (1, 2, 3)
+        t["hdf5"] = Target("hdf5", _bytes_of(write_h5, ".h5", workdir), 2048, "f.h5")
+    try:
+        import tifffile
+    except ImportError:
+        tifffile = None
+    if tifffile is not None:
+        t["tiff"] = Target("tiff", _bytes_of(
+            lambda p: tifffile.imwrite(p, data, photometric="minisblack"), ".tif",
+            workdir), 256, "f.tif")
+        t["tiff-imagej"] = Target("tiff-imagej", _bytes_of(
+            lambda p: tifffile.imwrite(p, data.astype("<u2"), imagej=True,
+                                       resolution=(2.0, 4.0),
+                                       metadata={"spacing": 2.5, "axes": "ZYX"}),
+            ".tif", workdir), 512, "f.tif")
+    try:
+        import SimpleITK as sitk
+    except ImportError:
+        sitk = None
+    if sitk is not None:
+        img = sitk.GetImageFromArray(data.astype(np.int16))
+        img.SetSpacing((0.5, 0.6, 2.0))
+        t["metaimage"] = Target("metaimage", _bytes_of(
+            lambda p: sitk.WriteImage(img, str(p)), ".mha", workdir), 400, "f.mha")
+        sitk.WriteImage(img, str(workdir / "seed.mhd"))
+        header = (workdir / "seed.mhd").read_bytes()
+        raw = (workdir / "seed.raw").read_bytes()
+        t["metaimage-mhd"] = Target("metaimage-mhd", header, len(header), "seed.mhd",
+                                    setup=_companion({"seed.raw": raw}))
+    try:
+        import nibabel as nib
+    except ImportError:
+        nib = None
+    if nib is not None:
+        affine = np.array([[0, -0.8, 0, 10], [1.2, 0, 0, -5], [0, 0, 2, 3], [0, 0, 0, 1.0]])
+        mgh = nib.MGHImage(data.transpose(2, 1, 0).astype(np.float32), affine)
+        t["mgh"] = Target("mgh", _bytes_of(lambda p: nib.save(mgh, str(p)), ".mgh",
+                                           workdir), 284, "f.mgh")
+        t["mgz"] = Target("mgz", _bytes_of(lambda p: nib.save(mgh, str(p)), ".mgz",
+                                           workdir), 24, "f.mgz", compressed=True)
+        analyze = nib.AnalyzeImage(data.transpose(2, 1, 0).astype(np.int16), affine)
+        nib.save(analyze, str(workdir / "seed.hdr"))
+        t["analyze"] = Target("analyze", (workdir / "seed.hdr").read_bytes(), 348,
+                              "seed.hdr", setup=_companion(
+                                  {"seed.img": (workdir / "seed.img").read_bytes()}))
     return t
 
 
@@ -219,7 +297,7 @@ def check_mutant(target: Target, workdir: Path, blob: bytes) -> None:
     """Write ``blob`` as the target's file, read it, assert the contract (module doc)."""
     path = workdir / target.filename
     path.parent.mkdir(parents=True, exist_ok=True)
-    read_path = target.setup(path.parent) if target.setup else path
+    read_path = (target.setup(path.parent) or path) if target.setup else path
     path.write_bytes(blob)
     inputs = sum(p.stat().st_size for p in path.parent.iterdir() if p.is_file()) \
         if target.setup else len(blob)
@@ -269,4 +347,6 @@ def fuzz(target: Target, workdir: Path, examples: int, *, derandomize: bool = Tr
 
 # Every target's name (build_targets leaves out those whose library is missing)
 TARGETS = ["den", "vol", "npy", "raw", "raw-explicit", "nrrd-raw", "nrrd-gzip",
-           "nrrd-ascii", "nrrd-channels", "nifti", "nifti2", "nifti-gz", "dicom", "sniff"]
+           "nrrd-ascii", "nrrd-channels", "nifti", "nifti2", "nifti-gz", "dicom",
+           "npz", "npz-compressed", "hdf5", "tiff", "tiff-imagej", "metaimage",
+           "metaimage-mhd", "mgh", "mgz", "analyze", "sniff"]

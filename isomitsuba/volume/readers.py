@@ -33,7 +33,7 @@ from ._common import MissingReaderError
 from .den import HEADER_SIZE as DEN_HEADER_SIZE, read_den
 from .dicom import read_dicom, sniff as sniff_dicom
 from .hdf5 import MAGIC as HDF5_MAGIC, read_hdf5
-from .metaimage import read_metaimage
+from .metaimage import read_metaimage, sniff as sniff_metaimage
 from .nibabel_formats import EXTENSIONS as NIBABEL_EXTENSIONS, read_nibabel
 from .npz import read_npz
 from .tiff import MAGICS as TIFF_MAGICS, read_tiff
@@ -91,9 +91,8 @@ FORMATS: tuple[Format, ...] = (
            lambda h, n: h.startswith(HDF5_MAGIC), extra="hdf5", members=True),
     Format("TIFF", read_tiff, (".tif", ".tiff"), lambda h, n: h[:4] in TIFF_MAGICS,
            options=("channel",), extra="tiff"),
-    Format("MetaImage", read_metaimage, (".mha", ".mhd"),
-           lambda h, n: h.lstrip().startswith((b"ObjectType", b"NDims")),
-           options=("channel",), extra="itk"),
+    Format("MetaImage", read_metaimage, (".mha", ".mhd"), lambda h, n: sniff_metaimage(h),
+           options=("channel",)),
     Format("nibabel (MGH, MINC, Analyze, PAR/REC)", read_nibabel, NIBABEL_EXTENSIONS,
            None, options=("channel",), extra="nifti"),
 )

@@ -10,6 +10,7 @@ The series' shape and type are checked before its pages are decoded.
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 
@@ -51,15 +52,30 @@ def _imagej_spacing(tif):
 def read_tiff(path: str | os.PathLike, *, channel: int | None = None, nan=None) -> Volume:
     """Read a TIFF stack's first series into a :class:`Volume` (see module docstring)."""
     tifffile = require("tifffile", package="tifffile", extra="tiff", what="TIFF stacks")
+    # tifffile logs every oddity of a broken file; the refusal below says what matters
+    log = logging.getLogger("tifffile")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        return _read(tifffile, path, channel, nan)
+    finally:
+        log.setLevel(level)
+
+
+def _read(tifffile, path, channel, nan) -> Volume:
     try:
         tif = tifffile.TiffFile(path)
     except Exception as e:  # noqa: BLE001 -- tifffile on hostile bytes
         raise library_error(path, "TIFF file", e) from e
     with tif:
         try:
-            series = tif.series[0]
+            series = tif.series[0] if tif.series else None
+            if series is None or not series.shape:
+                raise VolumeFormatError(f"{path}: TIFF file holds no image series")
             shape, axes, dtype = tuple(series.shape), series.axes, np.dtype(series.dtype)
             spacing = _ome_spacing(tif.ome_metadata) if tif.is_ome else _imagej_spacing(tif)
+        except VolumeFormatError:
+            raise
         except Exception as e:  # noqa: BLE001
             raise library_error(path, "TIFF metadata", e) from e
         if dtype.kind not in "biuf":
