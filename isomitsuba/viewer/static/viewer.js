@@ -8,7 +8,7 @@ const $ = (id) => document.getElementById(id);
 const canvas = $("view"), ctx = canvas.getContext("2d");
 const viewer = window.viewer = {
   state: null, session: null, frames: 0, lastFrame: null, errors: [],
-  sentAt: {}, isoLatencies: [], connected: false, closed: false, nextId: 1,
+  sentAt: {}, sentKinds: [], isoLatencies: [], connected: false, closed: false, nextId: 1,
   selected: 0, send,
 };
 
@@ -33,6 +33,7 @@ function send(request) {
   if (ws.readyState !== WebSocket.OPEN) return null;
   request.id = viewer.nextId++;
   viewer.sentAt[request.id] = performance.now();
+  viewer.sentKinds.push(request.type);
   ws.send(JSON.stringify(request));
   return request.id;
 }
@@ -176,7 +177,7 @@ let isoPending = null, isoQueued = null;
 function setIso(value) {
   isoQueued = Number(value);
   $("iso").value = value; $("iso-value").value = value;
-  requestAnimationFrame(flushIso);
+  setTimeout(flushIso, 10);          // coalesce slider events (timers also run in background tabs)
 }
 function flushIso() {
   if (isoQueued === null) return;
@@ -193,7 +194,7 @@ let drag = {op: null, dx: 0, dy: 0, scheduled: false}, pinch = null, stillTimer 
 function queueCamera(op, dx, dy) {
   if (drag.op !== null && drag.op !== op) flushCamera();
   drag.op = op; drag.dx += dx; drag.dy += dy;
-  if (!drag.scheduled) { drag.scheduled = true; requestAnimationFrame(flushCamera); }
+  if (!drag.scheduled) { drag.scheduled = true; setTimeout(flushCamera, 10); }
 }
 function flushCamera() {
   drag.scheduled = false;
