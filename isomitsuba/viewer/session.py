@@ -30,7 +30,8 @@ import mitsuba as mi
 import numpy as np
 
 from ..cli import _write as write_images
-from ..cli import _clean_message, iso_suggestions
+from ..cli import _clean_message
+from ..isovalues import suggest
 from ..errors import check_choice
 from ..integrators.direct import SHADING
 from ..cell import METHODS, NORMALS
@@ -149,8 +150,7 @@ class Session:
         self.stats = {
             "range": [lo, hi],
             "histogram": counts.tolist(),
-            "suggestions": [{"values": v, "how": how}
-                            for v, how in iso_suggestions(volume.data, (lo, hi))],
+            "suggestions": [{"values": [s.value], "how": s.how} for s in suggest(volume.data)],
             "shape": list(volume.shape_xyz),
         }
 
