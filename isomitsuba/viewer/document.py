@@ -31,7 +31,7 @@ from ..data import resolve_data_file
 MOVABLE_EMITTERS = ("point", "directional", "spot")
 SHAPE_OPTIONS = ("method", "normals", "traversal")
 # Colours given to surfaces added in the viewer, in turn (linear RGB reflectance)
-PALETTE = ((0.8, 0.6, 0.5), (0.35, 0.55, 0.85), (0.9, 0.85, 0.4), (0.45, 0.8, 0.45),
+PALETTE = ((0.8, 0.72, 0.62), (0.35, 0.55, 0.85), (0.9, 0.85, 0.4), (0.45, 0.8, 0.45),
            (0.85, 0.4, 0.4), (0.7, 0.5, 0.85))
 
 
@@ -55,6 +55,7 @@ class SceneDocument:
         if root.tag != "scene":
             raise DocumentError(f"{label}: not a Mitsuba scene (root element <{root.tag}>)")
         self.root, self.base, self.label = root, Path(base), label
+        self.lights_follow = False      # whether the lights start out following the camera
         self._defaults = {d.get("name"): d.get("value") for d in root.iter("default")}
         self._absolute_filenames()
         if not self.surfaces():
@@ -79,7 +80,9 @@ class SceneDocument:
         return cls(root, path.resolve().parent, str(path))
 
     def copy(self) -> "SceneDocument":
-        return SceneDocument(copy.deepcopy(self.root), self.base, self.label)
+        new = SceneDocument(copy.deepcopy(self.root), self.base, self.label)
+        new.lights_follow = self.lights_follow
+        return new
 
     # ------------------------------------------------------------ helpers
     def _absolute_filenames(self):
@@ -245,59 +248,23 @@ class SceneDocument:
 
 
 # ------------------------------------------------------------ a scene around a volume
-def volume_document(path, iso: float | None, volume) -> SceneDocument:
-    """A scene around the volume file ``path`` (already read as ``volume``): the grid
-    centred at the origin and scaled to 2 units along its longest side, Z up, a camera
-    in front (from -Y) and a little to the left and above, a point key light and a
-    directional fill, ``isodirect`` Phong shading with shadows. ``iso`` defaults to the
-    middle of the data range."""
-    lo, hi = volume.value_range
-    iso = 0.5 * (lo + hi) if iso is None else iso
-    extent = np.asarray(volume.extent, dtype=np.float64)
-    scale = 2.0 / max(float(extent.max()), 1e-30)
-    centre = np.asarray(volume.grid_to_object(), dtype=np.float64)[:3, :3] @ (
-        0.5 * (np.asarray(volume.shape_xyz, dtype=np.float64) - 1)) + \
-        np.asarray(volume.grid_to_object(), dtype=np.float64)[:3, 3]
-    to_world = np.diag([scale, scale, scale, 1.0])
-    to_world[:3, 3] = -scale * centre
-    matrix = " ".join(_num(v) for v in to_world.ravel())
-    radius = float(np.linalg.norm(extent)) * scale / 2
-    distance = radius / np.tan(np.radians(30) / 2) * 1.05
-    direction = np.array([-0.45, -0.85, 0.3])
-    origin = distance * direction / np.linalg.norm(direction)
-    xml = f"""<scene version="3.0.0">
-    <integrator type="isodirect">
-        <string name="shading" value="phong"/>
-        <boolean name="shadows" value="true"/>
-    </integrator>
-    <sensor type="perspective" id="view">
-        <float name="fov" value="30"/>
-        <transform name="to_world">
-            <lookat origin="{', '.join(_num(v) for v in origin)}" target="0, 0, 0" up="0, 0, 1"/>
-        </transform>
-        <sampler type="independent"><integer name="sample_count" value="1"/></sampler>
-        <film type="hdrfilm">
-            <integer name="width" value="512"/>
-            <integer name="height" value="512"/>
-            <rfilter type="box"/>
-        </film>
-    </sensor>
-    <emitter type="point" id="light_0">
-        <point name="position" x="{_num(-0.6 * distance)}" y="{_num(-1.6 * distance)}" z="{_num(1.2 * distance)}"/>
-        <rgb name="intensity" value="{_num(3.0 * distance ** 2)}"/>
-    </emitter>
-    <emitter type="directional" id="light_1">
-        <vector name="direction" x="0.77" y="0.64" z="-0.3"/>
-        <rgb name="irradiance" value="0.25"/>
-    </emitter>
-    <shape type="isosurface" id="surface_0">
-        <string name="filename" value="{Path(path).resolve()}"/>
-        <float name="iso" value="{_num(iso)}"/>
-        <string name="method" value="marmitt"/>
-        <string name="normals" value="exact"/>
-        <string name="traversal" value="macrocell"/>
-        <transform name="to_world"><matrix value="{matrix}"/></transform>
-        <bsdf type="diffuse"><rgb name="reflectance" value="0.8, 0.6, 0.5"/></bsdf>
-    </shape>
-</scene>"""
-    return SceneDocument(ET.fromstring(xml), Path(path).resolve().parent, str(path))
+# The viewer's camera roams further than autoscene's framing: widen its clip range
+NEAR_FACTOR, FAR_FACTOR = 0.01, 100.0
+
+
+def volume_document(path, iso: float | None = None, **reader_options) -> SceneDocument:
+    """The scene of ``isomitsuba render VOLUME`` (:func:`isomitsuba.autoscene.volume_scene`:
+    framing camera, camera-fixed light rig, ``isodirect``) around the volume file
+    ``path``, one sample per pixel, with the near / far clip range widened by
+    ``NEAR_FACTOR`` / ``FAR_FACTOR`` so that zooming does not clip the surface.
+    ``iso`` defaults to autoscene's (the first suggested value)."""
+    from ..autoscene import volume_scene
+    from ..scenexml import to_xml
+
+    scene = volume_scene(str(path), iso=iso, spp=1, **reader_options)
+    scene["sensor"]["near_clip"] *= NEAR_FACTOR
+    scene["sensor"]["far_clip"] *= FAR_FACTOR
+    document = SceneDocument(ET.fromstring(to_xml(scene).split("?>", 1)[1].strip()),
+                             Path(path).resolve().parent, str(path))
+    document.lights_follow = True           # autoscene's rig is fixed to the camera
+    return document

@@ -46,10 +46,10 @@ log = logging.getLogger("isomitsuba.viewer")
 def load_source(source: str, iso: float | None = None) -> SceneDocument:
     """The document for ``source``: a Mitsuba scene (``.xml``) with iso-surfaces, or a
     volume file in any format the readers take (or a data-set name such as
-    ``brainsmall.den``), placed in a scene by :func:`~.document.volume_document`.
+    ``brainsmall.den``), in the scene of ``isomitsuba render VOLUME``
+    (:func:`~.document.volume_document`).
     ``iso`` sets every surface's iso-value (checked when the scene loads)."""
     from ..data import resolve_data_file
-    from ..volume import read_volume
 
     if not source:
         raise ViewerError("give a volume file or a scene (.xml)")
@@ -62,11 +62,7 @@ def load_source(source: str, iso: float | None = None) -> SceneDocument:
             for i in range(len(document.surfaces())):
                 document.set_iso(i, iso)
         return document
-    volume_path = path if path.exists() else Path(resolve_data_file(source))
-    volume = read_volume(volume_path)
-    if iso is not None:
-        volume.check_iso(iso)
-    return volume_document(volume_path, iso, volume)
+    return volume_document(path if path.exists() else resolve_data_file(source), iso)
 
 
 def _message(error: BaseException) -> str:

@@ -94,7 +94,7 @@ class Session:
         self.max_spp = int(max_spp)
         self.seq = 0                         # interactions applied so far
         self.camera = None
-        self.follow = False                  # lights follow the camera
+        self.follow = document.lights_follow  # lights follow the camera
         self.scene = None
         self._load()
 
