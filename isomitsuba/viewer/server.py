@@ -12,6 +12,9 @@ Routes (the server binds 127.0.0.1 only; every asset is served from ``static/``)
   requests (see :meth:`Session.apply`), each with an increasing ``id``.
 - ``GET /session/<id>/view.exr``, ``view.png``, ``view.xml``: "save image" and
   "export scene" of a tab's current view.
+- ``GET /stats``, only with ``ISOMITSUBA_VIEW_STATS=1`` in the environment (it turns on
+  Dr.Jit's kernel history): JIT kernels launched and compiled since the warm-up, the
+  server's resident memory (MiB) and open sessions, as JSON (``scripts/bench_viewer.py``).
 
 All rendering runs on one thread (Dr.Jit's scene objects stay on it); tabs take turns
 pass by pass, so several tabs share the two cores without interfering. A request that
@@ -25,6 +28,7 @@ import asyncio
 import errno
 import json
 import logging
+import os
 import secrets
 import signal
 import traceback
@@ -77,6 +81,8 @@ class Viewer:
         self.document, self.max_spp = document, max_spp
         self.sessions: dict[str, Session] = {}
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="isomitsuba-render")
+        self.kernels = {"launched": 0, "compiled": 0}
+        self.stats_enabled = os.environ.get("ISOMITSUBA_VIEW_STATS") == "1"
 
     async def call(self, fn, *args, **kwargs):
         """Run ``fn`` on the render thread."""
@@ -89,6 +95,8 @@ class Viewer:
         app.router.add_get("/ws", self.websocket)
         app.router.add_get("/session/{sid}/{name}", self.download)
         app.router.add_static("/static/", STATIC)
+        if self.stats_enabled:
+            app.router.add_get("/stats", self.stats)
         app.on_shutdown.append(self._shutdown)
         return app
 
@@ -189,6 +197,27 @@ class Viewer:
                                     "rays_per_s": frame.rays_per_s, "ack": ack})
                 await ws.send_bytes(frame.data)
 
+    def _count_kernels(self) -> dict:
+        """On the render thread: add the kernels Dr.Jit ran since the last call."""
+        import drjit as dr
+        for k in dr.kernel_history():
+            if k["type"] == dr.KernelType.JIT:
+                self.kernels["launched"] += 1
+                if not k.get("cache_hit"):
+                    self.kernels["compiled"] += 1
+                    log.warning("kernel compiled while serving: %d lanes, %s operations",
+                                k.get("size", 0), k.get("operation_count", "?"))
+        return dict(self.kernels)
+
+    async def stats(self, request):
+        kernels = await self.call(self._count_kernels)
+        rss = 0.0
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    rss = int(line.split()[1]) / 1024
+        return web.json_response({**kernels, "rss_mib": rss, "sessions": len(self.sessions)})
+
     # ------------------------------------------------------------------ downloads
     async def download(self, request):
         session = self.sessions.get(request.match_info["sid"])
@@ -211,7 +240,7 @@ class Viewer:
 
 
 # ---------------------------------------------------------------------- entry point
-async def _serve(viewer: Viewer, port: int, open_browser: bool, label: str, ready=None):
+async def _serve(viewer: Viewer, port: int, open_browser: bool, label: str, warm_up):
     runner = web.AppRunner(viewer.app(), access_log=None)
     await runner.setup()
     site = web.TCPSite(runner, HOST, port)
@@ -222,6 +251,11 @@ async def _serve(viewer: Viewer, port: int, open_browser: bool, label: str, read
         if e.errno == errno.EADDRINUSE:
             raise OSError(f"port {port} on {HOST} is in use (another viewer?); choose "
                           f"another with --port, or --port 0 for any free one") from None
+        raise
+    try:
+        await viewer.call(warm_up)
+    except BaseException:
+        await runner.cleanup()
         raise
     actual = site._server.sockets[0].getsockname()[1]
     url = f"http://{HOST}:{actual}/"
@@ -245,7 +279,8 @@ async def _serve(viewer: Viewer, port: int, open_browser: bool, label: str, read
 
 def main(source: str, *, iso=None, port: int = DEFAULT_PORT, open_browser: bool = True,
          max_spp: int = 64, variant: str = "llvm_ad_rgb") -> int:
-    """``isomitsuba view``: check that ``source`` loads, then serve until Ctrl+C."""
+    """``isomitsuba view``: bind the port, check that ``source`` loads and render it once
+    at every resolution (compiling the kernels), print the URL, serve until Ctrl+C."""
     import isomitsuba
     if not 0 <= port <= 65535:
         raise ValueError(f"--port must be in 0..65535, got {port}")
@@ -261,6 +296,8 @@ def main(source: str, *, iso=None, port: int = DEFAULT_PORT, open_browser: bool 
         session = Session(document, max_spp=1)
         session.warm_up()
         session.close()
-    viewer.pool.submit(warm_up).result()
-    asyncio.run(_serve(viewer, port, open_browser, source))
+        if viewer.stats_enabled:
+            import drjit as dr
+            dr.set_flag(dr.JitFlag.KernelHistory, True)
+    asyncio.run(_serve(viewer, port, open_browser, source, warm_up))
     return 0

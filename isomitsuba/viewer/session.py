@@ -53,7 +53,7 @@ class ViewerError(ValueError):
 class Frame:
     """An encoded image for the page, with what it took."""
     data: bytes
-    mime: str                 # image/png (final, lossless) or image/jpeg (while moving)
+    mime: str                 # image/png (the last pass, lossless), else image/jpeg
     width: int
     height: int
     spp: int                  # samples per pixel accumulated in it
@@ -406,7 +406,9 @@ class Session:
         else:
             self._sum = image if self._sum is None else self._sum + image
             self._spp += 1
-            mean, spp, mime = self.mean(), self._spp, "image/png"
+            # JPEG while refining (under a millisecond to encode), PNG for the last pass
+            mean, spp = self.mean(), self._spp
+            mime = "image/png" if spp >= self.max_spp else "image/jpeg"
         data = _encode(_srgb8(mean), mime)
         return Frame(data, mime, w, h, spp, 1000 * seconds, w * h / seconds, self.seq)
 

@@ -8,7 +8,7 @@ const $ = (id) => document.getElementById(id);
 const canvas = $("view"), ctx = canvas.getContext("2d");
 const viewer = window.viewer = {
   state: null, session: null, frames: 0, lastFrame: null, errors: [],
-  sentAt: {}, sentKinds: [], isoLatencies: [], connected: false, closed: false, nextId: 1,
+  sentAt: {}, sentKinds: [], isoLatencies: [], isoRenderMs: [], connected: false, closed: false, nextId: 1,
   selected: 0, send,
 };
 
@@ -51,6 +51,7 @@ function drawFrame(meta, blob) {
     viewer.lastFrame = Object.assign({shownAt: now}, meta);
     if (isoPending !== null && meta.ack !== null && meta.ack >= isoPending) {
       viewer.isoLatencies.push(now - viewer.sentAt[isoPending]);
+      viewer.isoRenderMs.push(meta.render_ms);
       isoPending = null;
     }
     const rays = meta.rays_per_s / 1e6;
@@ -208,7 +209,7 @@ function still(delay) {
 }
 canvas.addEventListener("contextmenu", (e) => e.preventDefault());
 canvas.addEventListener("pointerdown", (e) => {
-  canvas.setPointerCapture(e.pointerId);
+  try { canvas.setPointerCapture(e.pointerId); } catch (err) { /* synthetic pointer */ }
   pointers.set(e.pointerId, {x: e.clientX, y: e.clientY,
                              pan: e.button === 2 || e.shiftKey || e.button === 1});
   if (pointers.size === 2) {
