@@ -246,6 +246,10 @@ def test09_iso_surface_hit_reuse(mods):
             near |= background[1 + dy:41 + dy, 1 + dx:41 + dx]
     assert lost.any() and not (lost & ~near).any()
     assert stats["fallback_rays"] > 0
+    # Pixels whose own centre ray misses still get sub-ray hits from the candidate
+    # cells of their neighbours' primary hits (radius 1)
+    single, _ = render(mi, scene, "single")
+    assert ((single.max(axis=2) == 0) & (reuse.max(axis=2) > 0)).sum() > 10
 
 
 def test09b_passes_cover_every_stratum(mods):

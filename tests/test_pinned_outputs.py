@@ -192,6 +192,26 @@ def test01_aov_channels_on_planes(mi, aov_scene):
     assert (steps[off] == 0).all()
 
 
+def test01b_steps_of_axis_rays_entering_on_a_cell_face(mi):
+    """Rays along -x and +x on plane A's grid with the identity placement (grid = world),
+    x = 5.3, from x = 11.5 and x = -2.5 (exact in float32): both enter the occupied
+    bricks' box (x in [4, 6]) exactly on a cell face. Going -x the walk starts in the
+    cell below the face, cell 5, and hits at once: 1 step; going +x it starts in cell 4,
+    then cell 5: 2 steps. Depth 11.5 - 5.3 and 5.3 + 2.5."""
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "isoaov", "aovs": AOVS},
+                          "a": {"type": "isosurface", "data": mi.TensorXf(plane_data()),
+                                "iso": PLANE_ISO, "traversal": "dda"}})
+    rng = np.random.default_rng(5)
+    yz = rng.uniform(0.5, 10.5, (2, 200)).astype(np.float32)
+    for x0, dx, steps, depth in ((11.5, -1.0, 1, 11.5 - PLANE_ISO), (-2.5, 1.0, 2, PLANE_ISO + 2.5)):
+        ray = mi.Ray3f(mi.Point3f(np.full(200, x0, np.float32), yz[0], yz[1]),
+                       mi.Vector3f(dx, 0, 0))
+        _, valid, aov = sample(mi, scene, ray)
+        assert valid.all()
+        assert (aov[9] == steps).all(), (x0, np.unique(aov[9]))
+        assert np.abs(aov[0] - depth).max() <= 1e-5
+
+
 def test02_aov_channels_on_a_sphere(mi):
     """Sphere -|p - c|^2 = -R^2 (R = 4.6 cells, c = grid centre, world centre 0),
     rays from (0.2, -3, 0.1) at it: the hit point's radius lies in

@@ -226,3 +226,95 @@ def test07_hit_error_covers_the_float32_world_point(mi):
     spawned = bridge.spawn_ray(si, mi.Vector3f(w.astype(np.float32).T), [iso])
     t_cells = np.array(iso.ray_intersect_preliminary(spawned).t) / h
     assert (hit & (t_cells < 0.05)).sum() == 0
+
+
+def test08_no_hit_beyond_maxt(mi):
+    """A hit is reported only within [0, ray.maxt]: 20000 BrainSmall rays (iso 65.5)
+    traced again with maxt at their hit's t and 1 .. 5 float32 ulps below it: every
+    reported t <= maxt. The traversal stops at maxt, but the refinement can place a
+    root a few ulps past it (without the final check, 265 such hits with marmitt)."""
+    from isomitsuba.data import brainsmall_path
+    from isomitsuba.shape import IsoSurface
+    rng = np.random.default_rng(4)
+    centre = np.array([63.5, 63.5, 41.5])
+    u = rng.normal(size=(20000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = (centre + 150 * u).astype(np.float32)
+    d = (centre + rng.uniform(-50, 50, (20000, 3)) - o).astype(np.float32)
+    surf = IsoSurface({"filename": brainsmall_path(), "iso": 65.5})
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    t = np.array(surf.ray_intersect_preliminary(ray).t)
+    hit = np.isfinite(t)
+    assert hit.sum() > 8000
+    maxt = np.where(hit, t, 1).astype(np.float32)
+    for _ in range(6):
+        ray.maxt = mi.Float(maxt)
+        t2 = np.array(surf.ray_intersect_preliminary(ray).t)
+        assert not (np.isfinite(t2) & (t2 > maxt)).any()
+        maxt = np.nextafter(maxt, np.float32(0))
+
+
+def test09_isopath_russian_roulette_matches_path(mi):
+    """isopath is Mitsuba's path estimator, Russian roulette included: on the Cornell
+    box (native shapes, 32^2, 16 spp) with rr_depth 1 and max_depth 8 it gives Mitsuba's
+    ``path`` image (measured: mean |difference| 2.3e-9). Survivors not reweighted by
+    1 / q darken it by 14 % (mean |difference| 0.015)."""
+    sc = mi.cornell_box()
+    sc["sensor"]["film"]["width"] = sc["sensor"]["film"]["height"] = 32
+    sc["sensor"]["sampler"]["sample_count"] = 16
+    scene = mi.load_dict(sc)
+    render = lambda kind: np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": kind, "max_depth": 8, "rr_depth": 1})))
+    ref, got = render("path"), render("isopath")
+    assert np.allclose(got.mean(axis=(0, 1)), ref.mean(axis=(0, 1)), rtol=1e-4)
+    assert np.abs(got - ref).mean() < 1e-6
+
+
+def test10_triangle_test_against_float64(mi):
+    """hitreuse's direct ray-triangle test (Moller-Trumbore, edges widened by
+    EDGE_MARGIN) against a float64 test, for rays at a sphere mesh tested against the
+    triangle they hit, its neighbour in the list or a random one: the answers agree wherever the float64 hit point is more
+    than 1e-4 (barycentric) from an edge, in front of the origin."""
+    from isomitsuba import hitreuse
+    from isomitsuba.objectscene import uv_sphere
+    v, f = uv_sphere(1.0, 24, 12)
+    mesh = mi.Mesh("ball", len(v), len(f))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(v.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(f.astype(np.uint32).ravel())
+    params.update()
+    table = hitreuse.TriangleTable.of_scene(mi.load_dict({"type": "scene", "ball": mesh}))
+    # (rays that miss the mesh get index MISS, replaced by a random triangle below)
+    rng = np.random.default_rng(1)
+    n = 20000
+    o = rng.normal(size=(n, 3)) * 0.5 + [0, 0, 4]
+    d = rng.normal(size=(n, 3)) * 0.25 + [0, 0, -1]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = o.astype(np.float32), d.astype(np.float32)
+    # Each ray against the triangle Embree hits, the next one in the list (a
+    # neighbour: a near miss) or a random one
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    scene = mi.load_dict({"type": "scene", "ball": mesh})
+    own = np.array(table.index_of(scene.ray_intersect(ray))).astype(np.int64)
+    pick = rng.integers(0, 3, n)
+    tri = np.where(pick == 0, own, np.where(pick == 1, own + 1, rng.integers(0, len(f), n)))
+    tri = np.where((tri >= 0) & (tri < len(f)), tri, rng.integers(0, len(f), n))
+    hit, t, b1, b2 = table.intersect(ray, mi.UInt32(tri.astype(np.uint32)), True)
+    # float64 Moller-Trumbore
+    p0, p1, p2 = (v[f[tri, k]].astype(np.float32).astype(np.float64) for k in range(3))
+    e1, e2 = p1 - p0, p2 - p0
+    od, dd = o.astype(np.float64), d.astype(np.float64)
+    pv = np.cross(dd, e2)
+    det = (e1 * pv).sum(1)
+    tv = od - p0
+    qv = np.cross(tv, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):   # rays parallel to a triangle
+        c1 = (tv * pv).sum(1) / det
+        c2 = (dd * qv).sum(1) / det
+        tt = (e2 * qv).sum(1) / det
+    inside = (c1 >= 0) & (c2 >= 0) & (c1 + c2 <= 1) & (tt > 0)
+    clear = (np.minimum(np.minimum(np.abs(c1), np.abs(c2)), np.abs(1 - c1 - c2)) > 1e-4) \
+        & (np.abs(tt) > 1e-4)
+    hit = np.array(hit)
+    assert inside[clear].sum() > 50 and (~inside[clear]).sum() > 1000
+    assert np.array_equal(hit[clear], inside[clear])
