@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import isomitsuba
 from isomitsuba.data import brainsmall_path
+from isomitsuba.study.rays import brain_rays
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -33,15 +33,11 @@ TRAVERSALS = [dict(traversal="dda"), dict(traversal="macrocell"),
               dict(traversal="march", step=0.1)]
 
 
-def brain_rays(n=8000, ties=1000, seed=7):
+def rays_with_ties(n=8000, ties=1000, seed=7):
     """Rays at BrainSmall from 150 cells away, plus axis-parallel and diagonal rays
     along node lines (exit ties on every step): (o, d) float32, (n + ties, 3)."""
     rng = np.random.default_rng(seed)
-    centre = np.array([63.5, 63.5, 41.5])
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = centre + 150 * u
-    d = centre + rng.uniform(-60, 60, (n, 3)) - o
+    o, d = brain_rays(rng, n, spread=60)
     o_tie = np.stack([np.full(ties, -5.0), rng.integers(0, 127, ties),
                       rng.integers(0, 83, ties)], 1)
     d_tie = np.stack([np.ones(ties), rng.choice([0, 1, -1], ties),
@@ -51,21 +47,19 @@ def brain_rays(n=8000, ties=1000, seed=7):
 
 
 @pytest.fixture(scope="module")
-def brain():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba as mi
+def surfaces(mi):
     from isomitsuba.shape import IsoSurface
-    o, d = brain_rays()
+    o, d = rays_with_ties()
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     return lambda **kw: IsoSurface({"filename": brainsmall_path(), **kw}), ray
 
 
 @pytest.mark.parametrize("kw", TRAVERSALS, ids=lambda kw: "-".join(map(str, kw.values())))
-def test01_budget_is_never_reached_on_correct_steps(brain, kw):
+def test01_budget_is_never_reached_on_correct_steps(surfaces, kw):
     """Measured (9000 rays, 3 iso-values): the longest walk takes <= 0.31 of the budget
     for every traversal (dda 0.29, march 0.31, leaping ones <= 0.19); asserted: no lane
     exhausted and every walk under half the budget."""
-    make, ray = brain
+    make, ray = surfaces
     for iso in (30.5, 65.5, 120.5):
         surf = make(iso=iso, **kw)
         steps = np.array(surf.traversal_steps(ray))
@@ -76,13 +70,11 @@ def test01_budget_is_never_reached_on_correct_steps(brain, kw):
 
 @pytest.mark.parametrize("kw", [dict(traversal="dda"), dict(traversal="macrocell"),
                                 dict(traversal="march")], ids=lambda kw: kw["traversal"])
-def test02_budget_ends_the_walk_with_no_hit_and_counts_it(brain, kw):
+def test02_budget_ends_the_walk_with_no_hit_and_counts_it(surfaces, mi, dr, kw):
     """With the budget cut to 12 iterations, exactly the lanes that needed more end
     with no hit (t = inf), 12 steps and ``traversal_exhausted`` set; the others keep
     their hit bit for bit."""
-    import drjit as dr
-    import mitsuba as mi
-    make, ray = brain
+    make, ray = surfaces
     surf = make(iso=65.5, **kw)
     t_full = np.array(surf.ray_intersect_preliminary(ray).t)
     steps_full = np.array(surf.traversal_steps(ray))

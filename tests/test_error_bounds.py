@@ -161,3 +161,23 @@ def test04_march_bounds(brain_rays, step):
     assert (t2[lost] - t1[lost] <= step * (1 + 1e-6)).all()
     assert np.abs(t[first] - t1[first]).max() <= 1e-4
     assert lost.sum() <= (0.05 if step == 0.5 else 0.25) * ref.sum()
+
+
+def test05_schwarze_failure_rate_on_random_cells():
+    """schwarze claims no exactness (a closed form, ill-conditioned near degenerate
+    cubics), so its bounds are measured ones, about 1.5-2x: on 10000 random cells no
+    NaN, no hit outside the interval, failures (missed, wrong root, inaccurate; the
+    report's scoring) <= 6 % (measured 4.0 %, docs/robustness.md 3.9 % of 20000),
+    hit/miss disagreements <= 70 (measured 36), depth p99 <= 1.6e-3 cells (measured
+    8.1e-4)."""
+    cases = R.cells_random(np.random.default_rng(3), 10000)
+    refs = R.reference_set(cases)
+    t = R.run_cells(cases, "schwarze")
+    s = R.score_cells(cases, t, refs)
+    assert s["nan"] == 0 and s["outside"] == 0
+    assert s["fail"] <= 0.06 * s["n"], s["fail"]
+    ref = refs[:, 0]
+    assert (np.isfinite(t) != np.isfinite(ref)).sum() <= 70
+    both = np.isfinite(t) & np.isfinite(ref)
+    err = np.abs(t[both] - ref[both]) * np.linalg.norm(cases.d[both], axis=1)
+    assert np.percentile(err, 99) <= 1.6e-3

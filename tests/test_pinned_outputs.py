@@ -24,8 +24,6 @@ World placement: ``to_world = translate(-0.55) scale(0.1)`` (the 12^3-node grid 
 import numpy as np
 import pytest
 
-import isomitsuba
-
 N = 12
 SCALE = 0.1
 SHIFT = -0.55
@@ -36,13 +34,6 @@ CENTRE = (N - 1) / 2                         # grid centre 5.5
 # marmitt's depth error on rays a few tens of cells long: <= 2e-5 cells
 # (docs/robustness.md); in world units at 0.1 per cell, plus float32 rounding of t ~ 3
 DEPTH_TOL = 2e-5 * SCALE + 3 * 2.0 ** -23 * 4
-
-
-@pytest.fixture(scope="module")
-def mi():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba
-    return mitsuba
 
 
 def place(mi, shift=(SHIFT,) * 3, scale=SCALE):
@@ -81,8 +72,8 @@ def sample(mi, scene, ray):
 
 
 def dr_width(ray):
-    import drjit as dr
-    return dr.width(ray.o)
+    import drjit
+    return drjit.width(ray.o)
 
 
 # ----------------------------------------------------------------- isoaov

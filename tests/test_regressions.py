@@ -26,14 +26,7 @@ unit of every distance below.
 import numpy as np
 import pytest
 
-import isomitsuba
-
-
-@pytest.fixture(scope="module")
-def mi():
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba
-    return mitsuba
+from isomitsuba.study.rays import brain_rays
 
 
 def random_cells(rng, n):
@@ -235,12 +228,7 @@ def test08_no_hit_beyond_maxt(mi):
     root a few ulps past it (without the final check, 265 such hits with marmitt)."""
     from isomitsuba.data import brainsmall_path
     from isomitsuba.shape import IsoSurface
-    rng = np.random.default_rng(4)
-    centre = np.array([63.5, 63.5, 41.5])
-    u = rng.normal(size=(20000, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = (centre + 150 * u).astype(np.float32)
-    d = (centre + rng.uniform(-50, 50, (20000, 3)) - o).astype(np.float32)
+    o, d = brain_rays(np.random.default_rng(4), 20000, spread=50)
     surf = IsoSurface({"filename": brainsmall_path(), "iso": 65.5})
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     t = np.array(surf.ray_intersect_preliminary(ray).t)
