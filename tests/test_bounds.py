@@ -144,7 +144,7 @@ STALLED_MARCH = textwrap.dedent("""
 """)
 
 
-def _run_child(script, timeout=120):
+def _run_child(script, timeout=60):
     try:
         done = subprocess.run([sys.executable, "-c", script], capture_output=True,
                               text=True, timeout=timeout, cwd=REPO)

@@ -124,15 +124,18 @@ def test07_random_cells_against_dense_sampling(mods):
     o = rng.uniform(0, 1, (n, 3))
     d = rng.normal(size=(n, 3))
     t = cell.intersect_cells(c, 0.0, o, d, 0.0, 1.0)
-    # Dense samples of the interpolant along each ray (float64), 20 rays at a time:
-    # the (rays, samples, 8, 3) weights of all 400 at once took 2.3 GB
+    # Dense samples of the interpolant along each ray (float64), corner by corner and
+    # 100 rays at a time (the (rays, samples, 8, 3) weights of all 400 at once: 2.3 GB)
     ts = np.linspace(0, 1, 20001)
     sign = np.empty((n, len(ts)), dtype=bool)
-    for a in range(0, n, 20):
-        p = o[a:a + 20, None] + ts[None, :, None] * d[a:a + 20, None]
-        w = np.prod(np.where(CORNER_OFFSETS[None, None], p[:, :, None], 1 - p[:, :, None]),
-                    axis=3)
-        sign[a:a + 20] = np.signbit((w * c[a:a + 20, None]).sum(axis=2))
+    for a in range(0, n, 100):
+        p = o[a:a + 100, None] + ts[None, :, None] * d[a:a + 100, None]   # (rays, t, 3)
+        f = np.zeros(p.shape[:2])
+        for q, bits in enumerate(CORNER_OFFSETS):
+            w = np.prod([p[..., k] if bit else 1 - p[..., k] for k, bit in enumerate(bits)],
+                        axis=0)
+            f += c[a:a + 100, q, None] * w
+        sign[a:a + 100] = np.signbit(f)
     change = np.argmax(sign[:, 1:] != sign[:, :1], axis=1)
     has = (sign[:, 1:] != sign[:, :1]).any(axis=1)
     # Every sampled crossing is found, no earlier than the sample before it
