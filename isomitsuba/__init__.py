@@ -19,9 +19,9 @@ __version__ = "0.1.0"
 # Modules that define classes on variant-specific Mitsuba types, or register plugins;
 # re-imported on every variant change, as Mitsuba does for its Python plugins.
 _VARIANT_MODULES = (
-    "isomitsuba.traversal.dda",
     "isomitsuba.integrators.bridge",
     "isomitsuba.shape",
+    "isomitsuba.integrators.standin",
     "isomitsuba.integrators.direct",
     "isomitsuba.integrators.path",
     "isomitsuba.integrators.aov",

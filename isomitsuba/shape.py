@@ -9,8 +9,11 @@ directly (no triangle mesh in between).
      - Description
    * - filename
      - string
-     - Volume file (``.den``, ``.vol``, ``.npy``); relative paths are resolved like any
-       Mitsuba file. Exactly one of ``filename`` and ``data`` is required.
+     - Volume file: ``.den`` (VolPack), ``.vol`` (Mitsuba grid volume), ``.npy``, NRRD
+       (``.nrrd``, ``.nhdr``), NIfTI (``.nii``, ``.nii.gz``), raw
+       (``name_WxHxD_dtype.raw``) or a DICOM series (a folder or one of its files); see
+       ``docs/volumes.md``. Relative paths are resolved like any Mitsuba file. Exactly
+       one of ``filename`` and ``data`` is required.
    * - dimensions, dtype, byteorder
      - string
      - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
@@ -79,8 +82,11 @@ directly (no triangle mesh in between).
      - The surface's BSDF. (Default: ``diffuse``)
 
 Parameters that belong to another method or traversal than the chosen one (e.g.
-``eps`` with ``method="marmitt"``) are accepted and ignored, so that one scene template
-can expose them all; unknown names are errors.
+``eps`` with ``method="marmitt"``) are accepted and ignored (a traversal's are still
+checked), so that one scene template can expose them all; unknown names are errors.
+The properties are parsed once into typed values (:mod:`isomitsuba.shape_props`):
+``IsoSurface(props)`` is ``IsoSurface.from_props(props)``, and the constructor also
+takes the typed values directly (``IsoSurface(volume, iso=..., method=..., ...)``).
 
 Normals face the lower-value side of the iso-surface (``n = -grad f / |grad f|``).
 
@@ -100,7 +106,8 @@ In Python::
 Mitsuba adopts after 3.9.1 (``bbox``, ``primitive_count``, ``ray_intersect_preliminary``,
 ``compute_surface_interaction``, ``ray_test``); changing its base class to ``mi.Shape``
 makes it a true shape. 3.9.1 cannot call Python shapes from its ray tracer, so the
-registered plugin returns :class:`IsoSurfaceStandIn`, a native mesh that carries the
+registered plugin returns :class:`~isomitsuba.integrators.standin.IsoSurfaceStandIn`
+(next to the bridge that uses it), a native mesh that carries the
 BSDF and the bounding box but whose single triangle is degenerate (never hit); the
 project's integrators find stand-ins in the scene and intersect their iso-surfaces
 themselves (see ``docs/bridge.md``).
@@ -112,202 +119,110 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .cell import METHODS, NORMALS, make_method
-from .cell.cubic import cubic_coefficients, eval_cubic
-from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradients,
-                           virtual_voxel_gradient)
-from .data import resolve_data_file
-from .errors import ParameterError, check_choice
-from .traversal.dda import CORNERS, BrickLevel, GridBuffers, Hit, first_cell, gather
-from .traversal.macrocell import brick_minmax, empty_distance, occupied_box
-from .traversal.march import first_segment, place_hit
-from .volume import Volume, read_volume
+from .cell import make_method
+from .grid import CORNERS, GridStore, trilinear, upload
+from .normals import make_normals
+from .normals.exact import exact_gradient
+from .shape_props import (METHOD_PARAMETERS, PARAMETERS, READER_PARAMETERS,  # noqa: F401
+                          IsoSurfaceArgs, parse_props, to_world_matrix)
+from .traversal import TRAVERSALS, make_traversal  # noqa: F401  (TRAVERSALS: re-export)
+from .traversal.macrocell import DEFAULT_BRICK, MinMaxBricks, occupied_box  # noqa: F401
+from .volume import Volume
 
-TRAVERSALS = ("macrocell", "dda", "octree", "nested", "march")
-# Parameters of the intersection methods, accepted where the chosen method has them
-METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
-# Options of the file readers (docs/volumes.md), passed on where the format takes them
-READER_PARAMETERS = ("dimensions", "dtype", "byteorder", "channel")
-PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
-              "brick", "depth", "factors", "step", "to_world") + METHOD_PARAMETERS + \
-    READER_PARAMETERS
-
-
-DEFAULT_BRICK = 2
 # Brick size of the box that rays are clipped to per iso-value (all traversals alike, so
 # that they enter the grid at the same point and stay bit-identical)
 OCCUPIED_BRICK = 2
 
 
-def _parse_brick(value) -> int:
-    """Cells per brick edge: a power of two >= 2."""
-    try:
-        brick = int(value)
-    except (TypeError, ValueError):
-        brick = 0
-    if brick < 2 or brick & (brick - 1) or str(value).strip() != str(brick):
-        raise ParameterError(f'isosurface: brick must be a power of two >= 2, got "{value}"')
-    return brick
-
-
-def _pyramid_sizes(traversal, depth, factors) -> tuple:
-    """Brick sizes (cells per edge, coarsest first) of the octree / nested grids."""
-    if traversal == "octree":
-        depth = int(depth)
-        if not 1 <= depth <= 10:
-            raise ParameterError(f"isosurface: depth must be in 1..10, got {depth}")
-        return tuple(2 ** level for level in range(depth, 0, -1))
-    if traversal == "nested":
-        try:
-            f = [int(v) for v in str(factors).split(",")]
-        except ValueError:
-            f = []
-        if not f or any(v < 2 or v & (v - 1) for v in f):
-            raise ParameterError(f'isosurface: factors must be powers of two >= 2 '
-                                 f'separated by commas (e.g. "4,4"), got "{factors}"')
-        return tuple(int(np.prod(f[i:])) for i in range(len(f)))
-    return ()
-
-
-def _get(props, name, default=None):
-    """Read one property from a ``mi.Properties`` or a plain dict."""
-    if isinstance(props, dict):
-        return props.get(name, default)
-    return props[name] if name in props else default
-
-
-def _check_unknown(props):
-    """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
-    keys = props.keys()
-    for key in keys:
-        if key in PARAMETERS:
-            continue
-        if isinstance(props[key], mi.BSDF):
-            continue
-        raise ParameterError(
-            f'isosurface: unknown parameter "{key}"; valid parameters: '
-            f'{", ".join(PARAMETERS)} and a nested <bsdf>')
-
-
-def _load_volume(props, spacing) -> Volume:
-    filename, data = _get(props, "filename"), _get(props, "data")
-    if (filename is None) == (data is None):
-        raise ParameterError('isosurface: give exactly one of "filename" and "data"')
-    if filename is not None:
-        dims = _get(props, "dimensions")
-        if dims is not None:
-            try:
-                dims = tuple(int(v) for v in str(dims).replace("x", ",").split(","))
-            except ValueError:
-                dims = ()
-            if len(dims) != 3:
-                raise ParameterError(f'isosurface: dimensions must be "X,Y,Z" (or '
-                                     f'"XxYxZ"), got "{_get(props, "dimensions")}"')
-        channel = _get(props, "channel")
-        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
-                           shape_xyz=dims, dtype=_get(props, "dtype"),
-                           byteorder=_get(props, "byteorder"),
-                           channel=None if channel is None else int(channel))
-    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
-
-
-def _buffer(array: np.ndarray):
-    """A flat float32 Dr.Jit buffer: a Dr.Jit-owned copy in JIT variants (arrays mapped
-    straight from numpy get scalar gathers), a dynamic array in scalar variants."""
-    flat = np.ascontiguousarray(array, dtype=np.float32).ravel()
-    if dr.is_jit_v(mi.Float):
-        return dr.copy(mi.Float(flat))
-    return dr.scalar.ArrayXf(flat)
-
-
 class IsoSurface:
     """Iso-surface of a volume, written to Mitsuba's Python-shape API (see module doc).
 
-    Construct it from ``mi.Properties`` (as the plugin system does) or from a dict with
-    the same keys, where ``data`` may also be a numpy array.
+    ``IsoSurface(volume, *, iso=None, method="marmitt", normals="exact",
+    traversal="macrocell", to_world=None)``: ``volume`` a :class:`~isomitsuba.volume.Volume`
+    (or a (Z, Y, X) array), ``iso`` the iso-value (default: the middle of the data
+    range), ``method`` / ``normals`` / ``traversal`` a registry name or an instance
+    (:mod:`isomitsuba.cell`, :mod:`isomitsuba.normals`, :mod:`isomitsuba.traversal`),
+    ``to_world`` the object -> world transform (a Mitsuba transform or a 4 x 4 array).
+    ``IsoSurface(props)`` with a ``mi.Properties`` or a dict of the scene keys is
+    :meth:`from_props`.
+
+    Attributes: ``volume``; ``method``, ``normals``, ``traversal`` (the names);
+    ``cell_method``, ``normal_estimator``, ``grid_traversal`` (the instances); ``iso``
+    (the current iso-value); ``spawn_floor`` (world units); ``shape_ptr`` (the shape
+    pointer hits report).
     """
 
-    def __init__(self, props):
-        _check_unknown(props)
-        spacing = _get(props, "spacing")
-        if spacing is not None:
-            spacing = np.array(spacing, dtype=np.float64).reshape(-1)
-        self.volume = _load_volume(props, spacing)
-        self.method = check_choice("method", str(_get(props, "method", "marmitt")), METHODS)
-        # Sub-parameters of the other methods are accepted and ignored, so that one scene
-        # template can expose all of them (e.g. scenes/brain.xml); typos still fail
-        self._method = make_method(self.method, **{
-            p: _get(props, p) for p in METHODS[self.method].parameters
-            if _get(props, p) is not None})
-        self._bracket, self._refine = self._method.bracket, self._method.refine
-        self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
-        self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),
-                                      TRAVERSALS)
-        brick = _parse_brick(_get(props, "brick", DEFAULT_BRICK))
-        self.brick = brick if self.traversal == "macrocell" else 0
-        self.pyramid = _pyramid_sizes(self.traversal, _get(props, "depth", 4),
-                                      _get(props, "factors", "4,4"))
-        self.step = float(_get(props, "step", 0.5))
-        if not 1e-3 <= self.step <= 100:
-            raise ParameterError(f"isosurface: step must be in [0.001, 100] cells, got "
-                                 f"{self.step}")
+    def __init__(self, volume, *, iso=None, method="marmitt", normals="exact",
+                 traversal="macrocell", to_world=None):
+        if isinstance(volume, dict) or isinstance(volume, getattr(mi, "Properties", ())):
+            args = parse_props(volume)
+            volume, iso, method, normals, traversal, to_world = (
+                args.volume, args.iso, args.method, args.normals, args.traversal,
+                args.to_world)
+        self.volume = volume if isinstance(volume, Volume) else Volume(np.asarray(volume))
+        self.cell_method = make_method(method) if isinstance(method, str) else method
+        self.normal_estimator = make_normals(normals) if isinstance(normals, str) else normals
+        self.grid_traversal = (make_traversal(traversal) if isinstance(traversal, str)
+                               else traversal)
+        self.method = self.cell_method.name
+        self.normals = self.normal_estimator.name
+        self.traversal = self.grid_traversal.name
         lo, hi = self.volume.value_range
-        iso = self.volume.check_iso(0.5 * (lo + hi) if _get(props, "iso") is None
-                                    else _get(props, "iso"))
+        iso = self.volume.check_iso(0.5 * (lo + hi) if iso is None else iso)
 
         # ---- Placement: grid space -> object space (spacing) -> world (to_world)
-        to_world = _get(props, "to_world")
-        to_world = (mi.ScalarTransform4d() if to_world is None else
-                    mi.ScalarTransform4d(np.array(to_world.matrix, dtype=np.float64)))
-        self._grid_to_world_s = to_world @ mi.ScalarTransform4d(
-            self.volume.grid_to_object())
+        self._grid_to_world_s = mi.ScalarTransform4d(to_world_matrix(to_world)) @ \
+            mi.ScalarTransform4d(self.volume.grid_to_object())
         # Opaque, so that moving the shape does not bake constants into the kernel. The
         # ray setup runs in float64: a camera ~200 cells away would otherwise lose
-        # ~1e-5 cells to rounding before the traversal even starts.
-        self._to_grid = mi.Transform4d(self._grid_to_world_s.inverse())
-        self._grid_to_world = mi.Transform4f(
+        # ~1e-5 cells to rounding before the traversal even starts. Suffixes: 64 for
+        # float64 transforms, 32 for float32 ones, _s for the scalar (CPU) original.
+        self._to_grid64 = mi.Transform4d(self._grid_to_world_s.inverse())
+        self._grid_to_world32 = mi.Transform4f(
             np.array(self._grid_to_world_s.matrix, dtype=np.float32))
         self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
         self._to_grid32 = mi.Transform4f(np.array(self._grid_to_world_s.inverse().matrix,
                                                   dtype=np.float32))
-        dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64,
+        dr.make_opaque(self._to_grid64, self._grid_to_world32, self._grid_to_world64,
                        self._to_grid32)
 
         # The largest world length of a unit grid step (spectral norm), for hit_error
         self._stretch = float(np.linalg.norm(
             np.array(self._grid_to_world_s.matrix, dtype=np.float64)[:3, :3], 2))
-        # World distance a spawned ray needs beyond 2 hit_error (see cell/__init__.py)
-        self.spawn_floor = self._method.spawn_floor * self._stretch
+        # World distance a spawned ray needs beyond 2 hit_error (see cell/base.py)
+        self.spawn_floor = self.cell_method.spawn_floor * self._stretch
         self._grid = self._build_grid()
         self.set_iso(iso)
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
         self._shape_ptr = self._no_shape
 
+    @classmethod
+    def from_props(cls, props) -> "IsoSurface":
+        """The iso-surface of a ``mi.Properties`` or a dict with the scene keys (see
+        the module doc; :func:`~isomitsuba.shape_props.parse_props` checks them)."""
+        args: IsoSurfaceArgs = parse_props(props)
+        return cls(args.volume, iso=args.iso, method=args.method, normals=args.normals,
+                   traversal=args.traversal, to_world=args.to_world)
+
     # ------------------------------------------------------------------ setup
-    def _build_grid(self) -> GridBuffers:
-        """Upload exactly the data the chosen methods read."""
+    def _build_grid(self) -> GridStore:
+        """Upload what the chosen normal estimator and traversal read, once per volume."""
         v = self.volume.data
-        grid = GridBuffers(values=_buffer(v), shape_xyz=self.volume.shape_xyz)
-        # Min-max bricks of OCCUPIED_BRICK^3 cells on the CPU, for every traversal: each
-        # iso-value clips the rays to the box of the bricks that may hold it
-        self._occ_min, self._occ_max = brick_minmax(v, OCCUPIED_BRICK)
-        if self.brick:
-            # The min-max bricks stay on the CPU: the kernel reads only the distances
-            # derived from them per iso-value (set_iso)
-            self._brick_min, self._brick_max = (
-                (self._occ_min, self._occ_max) if self.brick == OCCUPIED_BRICK
-                else brick_minmax(v, self.brick))
-            grid.brick, grid.bricks_xyz = self.brick, self._brick_min.shape[::-1]
-        levels = []
-        for size in self.pyramid:
-            mins, maxs = brick_minmax(v, size)
-            levels.append(BrickLevel(size, _buffer(mins), _buffer(maxs), mins.shape[::-1]))
-        grid.levels = tuple(levels)
-        if self.normals == "grid":
-            grid.gradients = _buffer(vertex_gradients(v))
-        dr.eval(grid.values, grid.gradients, [(l.mins, l.maxs) for l in levels])
+        extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
+        grid = GridStore(values=upload(v), shape_xyz=self.volume.shape_xyz, **extra)
+        # Min-max bricks on the CPU, built per size on first use: the clip box of every
+        # traversal (OCCUPIED_BRICK) and the traversal's own structures
+        self._bricks = MinMaxBricks(v)
+        self.grid_traversal.build(v, self._bricks)
+        dr.eval(grid.values, grid.gradients)
         return grid
+
+    @property
+    def brick(self) -> int:
+        """Cells per brick edge of the ``macrocell`` traversal; 0 for the others."""
+        return getattr(self.grid_traversal, "brick", 0) if self.traversal == "macrocell" \
+            else 0
 
     @property
     def iso(self) -> float:
@@ -317,27 +232,31 @@ class IsoSurface:
     def set_iso(self, iso: float):
         """Change the iso-value (must lie strictly inside the data range).
 
-        The value is an opaque kernel input, so no kernel is recompiled. Only the
-        per-brick empty-space distances are rebuilt (milliseconds: numpy on the
-        iso-independent min-max bricks, one byte per brick uploaded), and the box of
-        the bricks that may hold the surface, to which rays are clipped.
+        The value is an opaque kernel input, so no kernel is recompiled. Only what the
+        traversal derives from the iso-value is rebuilt (``macrocell``: the per-brick
+        empty-space distances, numpy on the iso-independent min-max bricks, one byte per
+        brick uploaded), and the box of the bricks that may hold the surface, to which
+        rays are clipped.
         """
         self._iso_value = self.volume.check_iso(iso)
         self._iso = dr.opaque(mi.Float, self._iso_value)
-        lo, hi = occupied_box(self._occ_min, self._occ_max, self._iso_value,
+        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), self._iso_value,
                               OCCUPIED_BRICK, self.volume.shape_xyz)
         if dr.is_jit_v(mi.Float):
             self._occupied = (dr.opaque(mi.Vector3d, lo), dr.opaque(mi.Vector3d, hi))
         else:
             self._occupied = (mi.Vector3d(lo), mi.Vector3d(hi))
-        if self.brick:
-            dist = empty_distance(self._brick_min, self._brick_max, self._iso_value).ravel()
-            self._grid.distance = (dr.copy(mi.UInt8(dist)) if dr.is_jit_v(mi.Float)
-                                   else dist)
+        self.grid_traversal.set_iso(self._iso_value)
 
     def bind(self, shape):
         """Report hits as belonging to ``shape`` (the native stand-in in 3.9.1)."""
         self._shape_ptr = mi.ShapePtr(shape) if dr.is_jit_v(mi.Float) else shape
+
+    @property
+    def shape_ptr(self):
+        """The shape pointer that hits report in ``si.shape`` (``mi.ShapePtr``; the bound
+        stand-in, or a null pointer before :meth:`bind`)."""
+        return self._shape_ptr
 
     # --------------------------------------------------------- shape interface
     def bbox(self):
@@ -355,7 +274,7 @@ class IsoSurface:
 
     def _grid_ray(self, ray):
         """The ray in grid space, in float64; same parameter t as in world space."""
-        return self._to_grid @ mi.Point3d(ray.o), self._to_grid @ mi.Vector3d(ray.d)
+        return self._to_grid64 @ mi.Point3d(ray.o), self._to_grid64 @ mi.Vector3d(ray.d)
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
         """First hit along ``ray`` within ``[0, ray.maxt]`` (``t = inf`` where none)."""
@@ -371,8 +290,7 @@ class IsoSurface:
         ``cell`` (the node index a hit reports as ``prim_index``), ``t = inf`` where
         none: the direct intersection of the study's hit-reuse multisampling, which
         tests sub-pixel rays against the cells around the pixel's primary hit only."""
-        nx, ny, _ = self.volume.shape_xyz
-        c = mi.Vector3d(mi.Vector3i(cell % nx, (cell // nx) % ny, cell // (nx * ny)))
+        c = mi.Vector3d(self._grid.cell_of(cell))
         top = mi.Vector3d([n - 1 for n in self.volume.shape_xyz])
         box = (dr.maximum(c - radius, 0), dr.minimum(c + (radius + 1), top))
         return self._trace(ray, active, box)[0]
@@ -404,18 +322,14 @@ class IsoSurface:
         t_far = dr.minimum(dr.min(t_max), mi.Float64(ray.maxt) * d_len)
         active &= t_near <= t_far
 
-        # ---- Traverse in float32 from the entry point, bracketing the first root ...
+        # ---- Traverse in float32 from the entry point; the traversal calls the cell
+        # method for the hit (in float64 from the entry)
         o_e64 = dr.fma(d64, t_near, o64)
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         s_end = mi.Float(t_far - t_near)
-        if self.traversal == "march":
-            found, cell, sigma, steps = self._march(o_e, d, s_end, active)
-            s64 = t_near + mi.Float64(sigma)
-        else:
-            hit = first_cell(self._grid, o_e, d, s_end, self._iso, self._bracket, active)
-            sigma = self._refine_found(hit, o_e64, d64, d)
-            s64 = t_near + (mi.Float64(hit.s_cell) + mi.Float64(sigma))
-            found, cell, steps = hit.found, hit.cell, hit.steps
+        found, cell, s_hit, steps = self.grid_traversal.find(
+            self._grid, self.cell_method, o_e64, d64, o_e, d, s_end, self._iso, active)
+        s64 = t_near + s_hit
 
         # ---- Back to the world ray's parameter; keep the float32 rounding residual
         t64 = s64 * dr.rcp(d_len)
@@ -434,58 +348,6 @@ class IsoSurface:
             pi.shape = self._shape_ptr
         return pi, dr.select(active, steps, 0)
 
-    @dr.syntax
-    def _refine_found(self, hit, o_e64, d64, d):
-        """:meth:`_refine_hit` where the loop found a bracket, 0 elsewhere: a symbolic
-        `if`, so SIMD packets without a hit (background) skip the refinement."""
-        # Unpacked: the `if` passes plain arrays in, not the Hit dataclass
-        found, cell, s_cell, lo, hi, steps = (hit.found, hit.cell, hit.s_cell, hit.lo,
-                                              hit.hi, hit.steps)
-        sigma = mi.Float(0)
-        if found:
-            sigma = self._refine_hit(Hit(found, cell, s_cell, lo, hi, steps), o_e64, d64, d)
-        return sigma
-
-    def _refine_hit(self, hit, o_e64, d64, d):
-        """The hit in the loop's bracketed cell, in its local parameter.
-
-        The cell's cubic is rebuilt from a float64-exact local origin and bracketed
-        again (the loop's float32 origin is off by ~1e-6 cells); where that finds no
-        root (a root within rounding of a face, whose sign the loop carried from the
-        previous cell) or finds another piece of the cubic, the loop's bracket is used,
-        widened by a few float32 ulps of the largest grid coordinate."""
-        c = self._grid.corners(hit.cell, self._iso, hit.found)
-        origin = mi.Vector3f(dr.fma(d64, mi.Float64(hit.s_cell), o_e64) -
-                             mi.Vector3d(hit.cell))
-        k = cubic_coefficients(c, origin, d)
-        if not self._method.exact:
-            return self._refine(k, hit.lo, hit.hi, 0.0)
-        # Local exit of the cell along the unit direction
-        bound = dr.select(d > 0, mi.Vector3f(1), mi.Vector3f(0))
-        s1 = dr.maximum(dr.min(dr.select(d == 0, dr.inf, (bound - origin) * dr.rcp(d))), 0)
-        again, lo, hi = self._bracket(k, mi.Float(0), s1, eval_cubic(k, mi.Float(0)),
-                                      eval_cubic(k, s1))
-        # Only the same piece counts: at a face root the loop's carried sign can put the
-        # crossing at the entry, where the rebuilt cubic sees a later piece instead. The
-        # tolerance is a few float32 ulps of the largest grid coordinate: how far the
-        # loop's rounding can move a bracket (a fixed 1e-4 cells made hits at iso-valued
-        # nodes up to 1e-4 late in small grids)
-        slack = 8 * max(self.volume.shape_xyz) * 2.0 ** -24
-        again &= (dr.abs(lo - hit.lo) <= slack) & (dr.abs(hi - hit.hi) <= slack)
-        margin = dr.select(again, 0.0, slack)
-        return self._refine(k, dr.select(again, lo, hit.lo), dr.select(again, hi, hit.hi),
-                            margin)
-
-    def _march(self, o, d, s_end, active):
-        """The stepping-ray traversal: (found, cell, s) from the grid entry ``o``."""
-        step = mi.Float(self.step)                       # d is a unit vector: cells
-        found, lo, hi, f_lo, f_hi, steps = first_segment(self._grid, o, d, s_end, self._iso,
-                                                         step, active)
-        s = place_hit(self._grid, o, d, self._iso, self.method, lo, hi, f_lo, f_hi, found)
-        cells = mi.Vector3i([n - 2 for n in self.volume.shape_xyz])
-        cell = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s, o))), 0, cells)
-        return found, cell, s, steps
-
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
 
@@ -498,13 +360,11 @@ class IsoSurface:
         t64 = mi.Float64(pi.t) + mi.Float64(pi.prim_uv.x)
         p_grid64 = dr.fma(d, t64, o)
         p_grid = mi.Vector3f(p_grid64)
-        nx, ny, _ = self.volume.shape_xyz
-        idx = pi.prim_index
-        cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
+        cell = self._grid.cell_of(pi.prim_index)
         u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
 
         grad = self._gradient(cell, u, mi.Vector3f(p_grid), active)
-        n = dr.normalize(self._grid_to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
+        n = dr.normalize(self._grid_to_world32 @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
         # A vanishing gradient (flat cell) has no direction: face the ray instead
         n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))
 
@@ -534,17 +394,13 @@ class IsoSurface:
         diagonal (every method's hit lies in a cell that the surface crosses). Times
         the grid's largest world stretch, plus the float32 rounding of ``si.p``."""
         active = mi.Bool(active)
-        nx, ny, _ = self.volume.shape_xyz
-        idx = si.prim_index
-        cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
+        cell = self._grid.cell_of(si.prim_index)
         # float32 suffices: its rounding moves u by ~2^-24 |p_grid|, which the
         # coordinate term below covers
         p_grid = self._to_grid32 @ si.p
         u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
         c = self._grid.corners(cell, self._iso, active)
-        x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
-        y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]
-        f = dr.lerp(y[0], y[1], u.z)
+        f = trilinear(c, u)
         scale = c[0]
         for v in c:
             scale = dr.maximum(scale, dr.abs(v))
@@ -564,59 +420,22 @@ class IsoSurface:
         ``active`` (a symbolic `if`: packets without a hit skip the gathers)."""
         grad = mi.Vector3f(0)
         if active:
-            if dr.hint(self.normals == "grid", mode="scalar"):
-                grad = mi.Vector3f(interpolated_gradient(self._corner_gradients(cell, active),
-                                                         u))
-            elif dr.hint(self.normals == "smooth", mode="scalar"):
-                grad = mi.Vector3f(virtual_voxel_gradient(
-                    lambda q: self._grid.sample(q, active), p_grid))
-            else:
-                grad = mi.Vector3f(exact_gradient(self._grid.corners(cell, self._iso, active),
-                                                  u))
+            grad = mi.Vector3f(self.normal_estimator.gradient(self._grid, cell, u, p_grid,
+                                                              self._iso, active))
         return grad
-
-    def _corner_gradients(self, cell, active):
-        nx, ny, _ = self.volume.shape_xyz
-        base = self._grid.node_index(cell)
-        return [[gather(self._grid.gradients, 3 * (base + (i + nx * (j + ny * k))) + a, active)
-                 for a in range(3)] for i, j, k in CORNERS]
 
     def __repr__(self):
         return (f"IsoSurface[iso={self.iso}, method={self.method}, normals={self.normals}, "
-                f"traversal={self.traversal}, brick={self.brick}, {self.volume}]")
+                f"traversal={self.grid_traversal.describe()}, {self.volume}]")
 
 
-class IsoSurfaceStandIn(mi.Mesh):
-    """Native stand-in for an :class:`IsoSurface` in Mitsuba 3.9.1 scenes.
-
-    A mesh with one degenerate triangle along the iso-surface's bounding-box diagonal:
-    it gives the scene the right bounds and carries the BSDF, but Embree never hits a
-    zero-area triangle. Integrators of this project find it in ``scene.shapes()`` and
-    use :attr:`isosurface` to intersect the real surface.
-    """
-
-    def __init__(self, props):
-        self.isosurface = IsoSurface(props)
-        mesh_props = mi.Properties()
-        for key in props.keys():            # pass the BSDF on, mark everything read
-            value = props[key]
-            if isinstance(value, mi.BSDF):
-                mesh_props["bsdf"] = value
-        name = props.id() if props.id() else "isosurface"
-        super().__init__(name, 3, 1, mesh_props)
-        if props.id():
-            self.set_id(props.id())         # so mi.traverse names it like the XML id
-        bb = self.isosurface.bbox()
-        params = mi.traverse(self)
-        # Buffer types differ between JIT and scalar variants: reuse the mesh's own
-        params["vertex_positions"] = type(params["vertex_positions"])(np.array(
-            [bb.min, 0.5 * (bb.min + bb.max), bb.max], dtype=np.float32).ravel())
-        params["faces"] = type(params["faces"])(np.array([0, 1, 2], dtype=np.uint32))
-        params.update()
-        self.isosurface.bind(self)
-
-    def __repr__(self):
-        return f"IsoSurfaceStandIn[{self.isosurface}]"
+def __getattr__(name):
+    # Compatibility: the 3.9.1 stand-in moved next to the bridge that uses it
+    if name == "IsoSurfaceStandIn":
+        from .integrators.standin import IsoSurfaceStandIn
+        return IsoSurfaceStandIn
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-mi.register_shape("isosurface", lambda props: IsoSurfaceStandIn(props))
+__all__ = ["IsoSurface", "OCCUPIED_BRICK", "TRAVERSALS", "PARAMETERS",
+           "METHOD_PARAMETERS", "READER_PARAMETERS", "DEFAULT_BRICK"]

@@ -39,7 +39,6 @@ Grid space: node (i, j, k) = data[k, j, i] at the point (i, j, k); directions an
 (X, Y, Z); depth errors in cells.
 """
 
-import ast
 import json
 import subprocess
 import sys
@@ -51,6 +50,7 @@ import pytest
 
 from isomitsuba.cell import METHODS
 from isomitsuba.study import cases as R
+from isomitsuba.traversal import TRAVERSALS
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -86,19 +86,13 @@ def mods(variant):
 
 
 def traversals():
-    """Every traversal of the shape: ``shape.TRAVERSALS``, read from the source at
-    collection time (importing isomitsuba.shape needs a variant)."""
-    tree = ast.parse((REPO / "isomitsuba" / "shape.py").read_text())
-    for node in tree.body:
-        if isinstance(node, ast.Assign) and any(
-                getattr(t, "id", None) == "TRAVERSALS" for t in node.targets):
-            return list(ast.literal_eval(node.value))
-    raise AssertionError("isomitsuba/shape.py defines no TRAVERSALS")
+    """Every traversal of the registry (importable without a variant)."""
+    return list(TRAVERSALS)
 
 
 def exact_traversals():
     # 'march' is the study's stepping ray: it steps over crossing pairs by design
-    return [t for t in traversals() if t != "march"]
+    return [t for t, cls in TRAVERSALS.items() if cls.exact]
 
 
 # ------------------------------------------------------------------ Helpers -------------

@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import drjit as dr
 
+from .base import Method
 from .cubic import eval_cubic
-from .marmitt import _brackets
+from .roots import brackets, secant
 
 
-class _EndSignChange:
+class _EndSignChange(Method):
     """Shared detection: a sign change (or an exact zero) between entry and exit."""
 
     exact = False
@@ -29,25 +30,32 @@ class _EndSignChange:
     spawn_floor = 0.0      # sign tests: an origin on the right side is never re-hit
 
     def bracket(self, k, s0, s1, f0, f1):
-        return _brackets(f0, f1), s0, s1
+        return brackets(f0, f1), s0, s1
 
 
 class Midpoint(_EndSignChange):
-    """The hit is the middle of the cell's ray interval."""
+    """The hit is the middle of the cell's ray interval (of a stepping ray's segment)."""
 
     name = "midpoint"
 
     def refine(self, k, lo, hi, margin=0.0):
         return 0.5 * (lo + hi)
 
+    def place_on_segment(self, f, lo, hi, f_lo, f_hi):
+        return 0.5 * (lo + hi)
+
 
 class Linear(_EndSignChange):
-    """One linear interpolation between the entry and exit values."""
+    """One linear interpolation between the entry and exit values (of the cell's ray
+    interval, or of a stepping ray's segment)."""
 
     name = "linear"
 
     def refine(self, k, lo, hi, margin=0.0):
-        return _secant(k, lo, hi, eval_cubic(k, lo), eval_cubic(k, hi))
+        return secant(lo, hi, eval_cubic(k, lo), eval_cubic(k, hi))
+
+    def place_on_segment(self, f, lo, hi, f_lo, f_hi):
+        return secant(lo, hi, f_lo, f_hi)
 
 
 class Neubauer(_EndSignChange):
@@ -58,18 +66,11 @@ class Neubauer(_EndSignChange):
 
     def refine(self, k, lo, hi, margin=0.0):
         f_lo, f_hi = eval_cubic(k, lo), eval_cubic(k, hi)
-        x = _secant(k, lo, hi, f_lo, f_hi)
+        x = secant(lo, hi, f_lo, f_hi)
         for _ in range(self.iterations - 1):     # a small fixed count, unrolled
             fx = eval_cubic(k, x)
             keep_lo = (fx <= 0) == (f_lo <= 0)   # same side as lo: the root is above x
             lo, f_lo = dr.select(keep_lo, x, lo), dr.select(keep_lo, fx, f_lo)
             hi, f_hi = dr.select(keep_lo, hi, x), dr.select(keep_lo, f_hi, fx)
-            x = _secant(k, lo, hi, f_lo, f_hi)
+            x = secant(lo, hi, f_lo, f_hi)
         return x
-
-
-def _secant(k, lo, hi, f_lo, f_hi):
-    """Zero of the line through (lo, f_lo) and (hi, f_hi), clamped to [lo, hi] (rounding
-    can put a root at an end one ulp outside); the middle if the line is flat."""
-    x = dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
-    return dr.select(dr.isfinite(x), dr.clip(x, lo, hi), 0.5 * (lo + hi))

@@ -18,13 +18,9 @@ from __future__ import annotations
 
 import drjit as dr
 
+from .base import Method
 from .cubic import eval_cubic, eval_cubic_deriv
-
-
-def _brackets(f_lo, f_hi):
-    """True where [f_lo, f_hi] contains a zero: a sign change or an end exactly 0.
-    Written with comparisons, not a product, which would underflow for tiny values."""
-    return ((f_lo <= 0) & (f_hi >= 0)) | ((f_lo >= 0) & (f_hi <= 0))
+from .roots import brackets, secant
 
 
 def _derivative_roots(k, s0, s1):
@@ -61,7 +57,7 @@ def bracket(k, s0, s1, f0=None, f1=None):
         f1 = eval_cubic(k, s1)
     e1, e2 = _derivative_roots(k, s0, s1)
     fe1, fe2 = eval_cubic(k, e1), eval_cubic(k, e2)
-    hit_a, hit_b, hit_c = _brackets(f0, fe1), _brackets(fe1, fe2), _brackets(fe2, f1)
+    hit_a, hit_b, hit_c = brackets(f0, fe1), brackets(fe1, fe2), brackets(fe2, f1)
     lo = dr.select(hit_a, s0, dr.select(hit_b, e1, e2))
     hi = dr.select(hit_a, e1, dr.select(hit_b, e2, s1))
     return hit_a | hit_b | hit_c, lo, hi
@@ -94,9 +90,7 @@ def refine(k, lo, hi, margin=0.0, iterations: int = 12):
     # slightly past its end still orients correctly
     rising = f_hi >= f_lo
 
-    x = dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo)
-    x = dr.select(dr.isfinite(x), dr.clip(x, lo, hi), 0.5 * (lo + hi))
-    x = _newton(k, x, lo, hi, rising, iterations)
+    x = _newton(k, secant(lo, hi, f_lo, f_hi), lo, hi, rising, iterations)
     return dr.select(exact_lo, lo0, dr.select(exact_hi, hi0, x))
 
 
@@ -127,7 +121,7 @@ def _newton(k, x, lo, hi, rising, iterations):
     return x
 
 
-class Marmitt:
+class Marmitt(Method):
     """Exact first hit: bracket in the loop, refine once per ray (the functions above)."""
 
     name = "marmitt"

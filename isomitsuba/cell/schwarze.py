@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import drjit as dr
 
+from .base import Method
 
 
-class Schwarze:
+class Schwarze(Method):
     """Closed-form roots of the cell's cubic; the first in the interval is the hit."""
 
     name = "schwarze"

@@ -64,7 +64,7 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
         # ---- Which iso-surface was hit (hits report its stand-in), and its cell
         which = mi.Float(0)
         for number, iso in enumerate(isos, start=1):
-            which = dr.select(valid & (si.shape == iso._shape_ptr), number, which)
+            which = dr.select(valid & (si.shape == iso.shape_ptr), number, which)
         cell = dr.select(which > 0, mi.Float(si.prim_index), -1)
         # Steps need a second trace: only when asked for
         steps = mi.Float(0)

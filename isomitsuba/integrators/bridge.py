@@ -1,7 +1,8 @@
 """Scene queries that see both native shapes and iso-surfaces (the Mitsuba 3.9.1 bridge).
 
 Mitsuba 3.9.1's ray tracer cannot call Python shapes, so a scene holds an
-``IsoSurfaceStandIn`` (a native mesh that is never hit) for each iso-surface. These
+:class:`~.standin.IsoSurfaceStandIn` (a native mesh that is never hit) for each
+iso-surface. These
 helpers combine Mitsuba's native ``scene.ray_intersect`` / ``scene.ray_test`` with the
 iso-surfaces' own intersection routines, giving the closest hit over all shapes. Once
 :class:`~isomitsuba.shape.IsoSurface` derives from ``mi.Shape`` (Mitsuba after 3.9.1),
@@ -39,6 +40,13 @@ def _no_hit(ray):
     return si
 
 
+def clip_ray(ray, t):
+    """A copy of ``ray`` that ends at ``t`` where that is nearer than its ``maxt``."""
+    clipped = mi.Ray3f(ray)
+    clipped.maxt = dr.minimum(ray.maxt, t)
+    return clipped
+
+
 def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
     """Closest surface interaction over the native shapes and the iso-surfaces ``isos``.
 
@@ -51,12 +59,42 @@ def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
         si = _no_hit(ray)
     for iso in isos:
         # Only hits in front of the best one so far count
-        clipped = mi.Ray3f(ray)
-        clipped.maxt = dr.minimum(ray.maxt, si.t)
-        pi = iso.ray_intersect_preliminary(clipped, active=active)
+        pi = iso.ray_intersect_preliminary(clip_ray(ray, si.t), active=active)
         closer = active & pi.is_valid()
         si = dr.select(closer, iso.compute_surface_interaction(ray, pi, ray_flags,
                                                                active=closer), si)
+    return si
+
+
+def ray_intersect_preliminary(scene, ray, isos):
+    """Preliminary hits of ``ray`` over the whole scene: ``(native, [per iso-surface])``,
+    each iso-surface's valid only where it is closer than everything before it. With
+    :func:`surface_interaction`, :func:`ray_intersect` split in two, for integrators
+    that merge or defer preliminary hits (``multisample``)."""
+    if has_native_shapes(scene):
+        mesh_pi = scene.ray_intersect_preliminary(ray, False, mi.Bool(True))
+    else:
+        mesh_pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(ray.o))
+        mesh_pi.t = mi.Float(dr.inf)
+    iso_pis, best_t = [], mesh_pi.t
+    for iso in isos:
+        ipi = iso.ray_intersect_preliminary(clip_ray(ray, best_t))
+        best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
+        iso_pis.append(ipi)
+    return mesh_pi, iso_pis
+
+
+def surface_interaction(ray, mesh_pi, iso_pis, isos):
+    """The surface interaction of the closest of the preliminary hits ``mesh_pi``
+    (native) and ``iso_pis`` (one per iso-surface of ``isos``, each valid only where it
+    is the closest so far, as :func:`ray_intersect_preliminary` returns them)."""
+    si = mesh_pi.compute_surface_interaction(ray, mi.RayFlags.All, mesh_pi.is_valid())
+    si.t = dr.select(mesh_pi.is_valid(), si.t, dr.inf)
+    for iso, ipi in zip(isos, iso_pis):
+        closer = ipi.is_valid()
+        si = dr.select(closer, iso.compute_surface_interaction(ray, ipi, active=closer), si)
+    # Escaped rays carry the world -d, as Mitsuba's own interactions do
+    si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
     return si
 
 
@@ -82,7 +120,7 @@ def spawn_offset(si, isos):
         return mag
     reg = dr.reinterpret_array(mi.UInt32, si.shape)
     for iso in isos:
-        mine = si.is_valid() & (reg == dr.reinterpret_array(mi.UInt32, iso._shape_ptr))
+        mine = si.is_valid() & (reg == dr.reinterpret_array(mi.UInt32, iso.shape_ptr))
         mag = dr.select(mine, dr.maximum(2 * iso.hit_error(si, mine), iso.spawn_floor), mag)
     return mag
 

@@ -177,7 +177,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         si = bridge.ray_intersect(scene, ray, isos)
         triangles = table.index_of(si)
         reg = hitreuse.registry_id(si.shape)
-        cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(iso._shape_ptr)),
+        cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(iso.shape_ptr)),
                            si.prim_index, hitreuse.MISS) for iso in isos]
         dr.eval(triangles, cells)
         return hitreuse.candidate_lists(triangles, width, height, self.radius,
@@ -197,7 +197,8 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             for q in around:
                 cell = dr.select(cell == hitreuse.MISS, dr.gather(mi.UInt32, cell_of, q), cell)
             has = cell != hitreuse.MISS
-            ipi = iso.ray_intersect_block(self._clip(ray, best_t), cell, self.radius, has)
+            ipi = iso.ray_intersect_block(bridge.clip_ray(ray, best_t), cell, self.radius,
+                                          has)
             best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
             iso_pis.append(ipi)
             tested += dr.select(has, 1, 0)
@@ -205,28 +206,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             self.stats["candidates_tested"] += float(dr.sum(mi.Float(tested))[0])
         if self.mode == "fallback":
             mesh_pi, iso_pis = self._fallback(scene, ray, mesh_pi, iso_pis, isos)
-        return self._surface(ray, mesh_pi, iso_pis, isos)
-
-    @staticmethod
-    def _clip(ray, t):
-        clipped = mi.Ray3f(ray)
-        clipped.maxt = dr.minimum(ray.maxt, t)
-        return clipped
-
-    def _scene_preliminary(self, scene, ray, isos):
-        """Preliminary hits through the whole scene: (native, [per iso-surface]), each
-        iso-surface's valid only where closer than everything before it."""
-        if bridge.has_native_shapes(scene):
-            mesh_pi = scene.ray_intersect_preliminary(ray, False, mi.Bool(True))
-        else:
-            mesh_pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(ray.o))
-            mesh_pi.t = mi.Float(dr.inf)
-        iso_pis, best_t = [], mesh_pi.t
-        for iso in isos:
-            ipi = iso.ray_intersect_preliminary(self._clip(ray, best_t))
-            best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
-            iso_pis.append(ipi)
-        return mesh_pi, iso_pis
+        return bridge.surface_interaction(ray, mesh_pi, iso_pis, isos)
 
     def _fallback(self, scene, ray, mesh_pi, iso_pis, isos):
         """Trace the rays that missed every candidate through the whole scene: only
@@ -242,23 +222,13 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         self.stats["fallback_rays"] += n
         if n == 0:
             return mesh_pi, iso_pis
-        found = self._scene_preliminary(scene, dr.gather(mi.Ray3f, ray, index), isos)
+        found = bridge.ray_intersect_preliminary(scene, dr.gather(mi.Ray3f, ray, index),
+                                                 isos)
         dr.eval(found)
         rank = dr.prefix_sum(mi.UInt32(missed))          # exclusive
         merge = lambda pi, f: dr.select(missed, dr.gather(  # noqa: E731
             mi.PreliminaryIntersection3f, f, rank, missed), pi)
         return merge(mesh_pi, found[0]), [merge(a, b) for a, b in zip(iso_pis, found[1])]
-
-    def _surface(self, ray, mesh_pi, iso_pis, isos):
-        """The surface interaction of the closest of the preliminary hits."""
-        si = mesh_pi.compute_surface_interaction(ray, mi.RayFlags.All, mesh_pi.is_valid())
-        si.t = dr.select(mesh_pi.is_valid(), si.t, dr.inf)
-        for iso, ipi in zip(isos, iso_pis):
-            closer = ipi.is_valid()
-            si = dr.select(closer, iso.compute_surface_interaction(ray, ipi, active=closer), si)
-        # Escaped rays carry the world -d, as Mitsuba's own interactions do
-        si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
-        return si
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         raise RuntimeError("multisample renders whole images (its hit-reuse needs the "

@@ -13,6 +13,12 @@ Both cases share one exit computation. The cell test sits in a symbolic ``if``: 
 LLVM backend branches around it for SIMD packets in which no lane tests a cell, so
 packets that only leap do not pay for the corner gathers and the bracket.
 
+The loop (:func:`first_cell`) is shared by every cell-walking traversal: they differ
+only in the *skip structure* whose ``box(idx, iso, active)`` says which box the loop looks
+at (:class:`EveryCell` here; :class:`~.macrocell.BrickDistance`,
+:class:`~.pyramid.MinMaxPyramid`). :class:`CellTraversal` runs the loop and hands the
+bracketed cell to the cell method (``place_found``); :class:`DDA` is the plain one.
+
 Grid space: node (i, j, k) at point (i, j, k); cell (i, j, k) spans [i, i+1] x ... .
 The loop works on the ray ``o + s d`` re-based at its entry into the grid (``s = 0``),
 and reports the first cell whose bracket test succeeds, with the bracket in that cell's
@@ -27,113 +33,16 @@ import drjit as dr
 import mitsuba as mi
 
 from ..cell.cubic import cubic_coefficients, eval_cubic
-
-# Corner offsets in the order c[i + 2j + 4k]
-CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
-
-
-def gather(source, index, active, dtype=None):
-    """``dr.gather`` of one value per lane (``mi.Float`` unless ``dtype``); in scalar
-    variants (one ray at a time) a plain indexed read, as Dr.Jit has no scalar gather
-    into a Python number."""
-    if dr.is_jit_v(mi.Float):
-        return dr.gather(mi.Float if dtype is None else dtype, source, index, active)
-    return source[index] if active else 0
+from ..grid import GridStore
+from .base import Traversal
 
 
 @dataclass
-class BrickLevel:
-    """One level of a min-max pyramid (octree / nested grids): ``size`` cells per brick
-    edge (a power of two), bounds flat in (Mz, My, Mx) order over ``dims_xyz`` bricks.
-    Compared with the iso-value in the kernel, so nothing depends on it."""
-    size: int
-    mins: object
-    maxs: object
-    dims_xyz: tuple
-
-
-@dataclass
-class GridBuffers:
-    """Dr.Jit-side data of one grid, as the traversal and the cell tests read it.
-
-    ``values`` are the node samples, flat in (Z, Y, X) order. ``distance`` holds, per
-    brick of ``brick``^3 cells (flat in (Mz, My, Mx) order over ``bricks_xyz`` =
-    (Mx, My, Mz)), the Chebyshev distance in bricks to the nearest brick that may hold
-    the iso-value (0: this one may); it is rebuilt when the iso-value changes. Only what
-    the chosen methods need is set (no bricks for a plain DDA, no gradients unless
-    ``grid`` normals).
-
-    Every field is a dataclass field: Dr.Jit rebuilds dataclasses from their fields
-    when it traces a loop, and would drop anything else.
-    """
-    values: object
-    shape_xyz: tuple             # nodes along X, Y, Z
-    brick: int = 0               # cells per brick edge (power of two); 0: no bricks
-    distance: object = None
-    bricks_xyz: tuple = (1, 1, 1)
-    gradients: object = None     # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
-    levels: tuple = ()           # min-max pyramid, coarsest first (octree / nested only)
-
-    def node_index(self, idx):
-        nx, ny, _ = self.shape_xyz
-        return mi.UInt32(idx.x) + nx * (mi.UInt32(idx.y) + ny * mi.UInt32(idx.z))
+class EveryCell:
+    """The skip structure of the plain DDA: the box is always the current cell."""
 
     def box(self, idx, iso, active):
-        """The box the traversal looks at for cell ``idx``: ``(occupied, lo, size)``,
-        with ``lo`` and ``size`` in cells per axis. That is the cell itself where its
-        brick may hold the iso-value, else the cube of bricks within Chebyshev distance
-        ``D - 1`` of its brick (all empty), clipped to the grid; with a min-max pyramid,
-        the coarsest empty node around the cell."""
-        if self.levels:
-            return self._pyramid_box(idx, iso, active)
-        if not self.brick:
-            return mi.Bool(True), idx, mi.Vector3i(1)
-        shift = self.brick.bit_length() - 1
-        bx, by, _ = self.bricks_xyz
-        m = idx >> shift
-        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-        dist = mi.Int32(gather(self.distance, b, active, getattr(mi, "UInt8", None)))
-        occupied = dist == 0
-        cells = mi.Vector3i([n - 1 for n in self.shape_xyz])
-        lo = dr.maximum((m - (dist - 1)) << shift, 0)
-        hi = dr.minimum((m + dist) << shift, cells)
-        return (occupied, dr.select(occupied, idx, lo),
-                dr.select(occupied, mi.Vector3i(1), hi - lo))
-
-    def _pyramid_box(self, idx, iso, active):
-        """Octree / nested grids without a stack: every step looks the cell up in every
-        level and takes the coarsest node whose [min, max] misses the iso-value (a
-        restart from the root, instead of the study's local rays into the children)."""
-        occupied, box_lo, box_size = mi.Bool(True), idx, mi.Vector3i(1)
-        for level in reversed(self.levels):          # fine to coarse: coarse wins
-            shift = level.size.bit_length() - 1
-            bx, by, _ = level.dims_xyz
-            m = idx >> shift
-            b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-            full = ((gather(level.mins, b, active) <= iso) &
-                    (gather(level.maxs, b, active) >= iso))
-            box_lo = dr.select(full, box_lo, m << shift)
-            box_size = dr.select(full, box_size, mi.Vector3i(level.size))
-            occupied &= full
-        return occupied, box_lo, box_size
-
-    def sample(self, p, active):
-        """The trilinear interpolant at grid-space points ``p``, clamped to the grid."""
-        hi = mi.Vector3f([n - 1 for n in self.shape_xyz])
-        p = dr.clip(p, 0, hi)
-        cell = dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(hi) - 1)
-        u = p - mi.Vector3f(cell)
-        c = self.corners(cell, 0, active)
-        x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
-        y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]
-        return dr.lerp(y[0], y[1], u.z)
-
-    def corners(self, idx, iso, active):
-        """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
-        nx, ny, _ = self.shape_xyz
-        base = self.node_index(idx)
-        return [gather(self.values, base + (i + nx * (j + ny * k)), active) - iso
-                for i, j, k in CORNERS]
+        return mi.Bool(True), idx, mi.Vector3i(1)
 
 
 @dataclass
@@ -145,8 +54,6 @@ class Hit:
     lo: mi.Float           # bracket in the cell's local parameter
     hi: mi.Float
     steps: mi.UInt32       # loop iterations: cells tested + empty-space leaps
-    DRJIT_STRUCT = {"found": mi.Bool, "cell": mi.Vector3i, "s_cell": mi.Float,
-                    "lo": mi.Float, "hi": mi.Float, "steps": mi.UInt32}
 
 
 def local_origin(o, d, s_cell, cell):
@@ -164,9 +71,10 @@ def entry_cell(o, d, cells):
 
 
 @dr.syntax
-def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
+def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active) -> Hit:
     """Walk rays ``o + s d`` (grid space, ``s`` in ``[0, s_end]``, ``o`` inside the grid)
-    and return the first cell where ``bracket`` finds a root of the iso-surface."""
+    and return the first cell where ``bracket`` finds a root of the iso-surface;
+    ``skip.box`` says which box each step looks at (see the module doc)."""
     cells = [n - 1 for n in grid.shape_xyz]
     n_cells = mi.Vector3i(*cells)
     pos = d > 0
@@ -185,7 +93,7 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
 
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
         # ---- Which box to look at: the cell, or the empty cube of bricks around it
-        occupied, box_lo, box_size = grid.box(idx, iso, active)
+        occupied, box_lo, box_size = skip.box(idx, iso, active)
 
         # ---- Where the ray leaves the box
         bound = mi.Vector3f(box_lo + dr.select(pos, box_size, mi.Vector3i(0)))
@@ -230,3 +138,23 @@ def first_cell(grid: GridBuffers, o, d, s_end, iso, bracket, active) -> Hit:
         active &= (hit == False) & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))  # noqa: E712
 
     return Hit(found, idx, s, lo, hi, steps)
+
+
+class CellTraversal(Traversal):
+    """A traversal that walks cells with :func:`first_cell` and its skip structure
+    ``self.skip`` (set by :meth:`build`), then places the hit in the bracketed cell by
+    the cell method (``place_found``: float64 re-bracketing and refinement)."""
+
+    skip = EveryCell()
+
+    def find(self, grid, method, o64, d64, o, d, s_end, iso, active):
+        hit = first_cell(grid, self.skip, o, d, s_end, iso, method.bracket, active)
+        sigma = method.place_found(grid, hit.found, hit.cell, hit.s_cell, hit.lo, hit.hi,
+                                   o64, d64, d, iso)
+        return hit.found, hit.cell, mi.Float64(hit.s_cell) + mi.Float64(sigma), hit.steps
+
+
+class DDA(CellTraversal):
+    """Every cell along the ray, no empty-space skipping."""
+
+    name = "dda"

@@ -12,11 +12,24 @@ the Chebyshev (chessboard) distance, in bricks, to the nearest brick that may ho
 surface. A ray in a brick at distance ``D > 0`` can leap across the whole cube of
 ``(2D - 1)^3`` bricks around it, which is empty by construction. That is one byte per
 brick, and far fewer loop iterations than stepping brick by brick.
+
+:class:`Macrocell` is the traversal (``brick`` cells per brick edge), with
+:class:`BrickDistance` as the skip structure of the cell loop (:mod:`.dda`);
+:class:`MinMaxBricks` caches the min-max bricks of a volume per brick size, for every
+traversal that needs them and for the box rays are clipped to.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
 import numpy as np
+
+from ..errors import ParameterError
+from ..grid import gather
+from .dda import CellTraversal
 
 
 def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray]:
@@ -89,3 +102,81 @@ def empty_distance(mins: np.ndarray, maxs: np.ndarray, iso: float,
             reach[tuple(lo)] |= reach[tuple(hi)]
         dist += ~reach
     return dist
+
+
+class MinMaxBricks:
+    """The (min, max) bricks of one volume (numpy, (Z, Y, X)), built on first use per
+    brick size and kept: ``bricks(size) -> (mins, maxs)`` (:func:`brick_minmax`)."""
+
+    def __init__(self, values: np.ndarray):
+        self.values = values
+        self._built = {}
+
+    def __call__(self, size: int):
+        if size not in self._built:
+            self._built[size] = brick_minmax(self.values, size)
+        return self._built[size]
+
+
+@dataclass
+class BrickDistance:
+    """Skip structure of :class:`Macrocell`: per brick of ``brick``^3 cells (flat in
+    (Mz, My, Mx) order over ``bricks_xyz`` = (Mx, My, Mz)), the Chebyshev distance in
+    bricks to the nearest brick that may hold the iso-value (0: this one may), uint8;
+    ``cells_xyz``: cells along X, Y, Z. Every field is a dataclass field (see
+    :class:`~isomitsuba.grid.GridStore`)."""
+    brick: int
+    bricks_xyz: tuple
+    cells_xyz: tuple
+    distance: object = None
+
+    def box(self, idx, iso, active):
+        """The box the loop looks at for cell ``idx``: ``(occupied, lo, size)``, with
+        ``lo`` and ``size`` in cells per axis. That is the cell itself where its brick
+        may hold the iso-value, else the cube of bricks within Chebyshev distance
+        ``D - 1`` of its brick (all empty), clipped to the grid."""
+        shift = self.brick.bit_length() - 1
+        bx, by, _ = self.bricks_xyz
+        m = idx >> shift
+        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+        dist = mi.Int32(gather(self.distance, b, active, getattr(mi, "UInt8", None)))
+        occupied = dist == 0
+        cells = mi.Vector3i(self.cells_xyz)
+        lo = dr.maximum((m - (dist - 1)) << shift, 0)
+        hi = dr.minimum((m + dist) << shift, cells)
+        return (occupied, dr.select(occupied, idx, lo),
+                dr.select(occupied, mi.Vector3i(1), hi - lo))
+
+
+DEFAULT_BRICK = 2      # the fastest on BrainSmall in scripts/bench_core.py
+
+
+class Macrocell(CellTraversal):
+    """DDA that leaps over cubes of empty min-max bricks of ``brick``^3 cells (distance
+    field rebuilt per iso-value)."""
+
+    name = "macrocell"
+    parameters = {"brick": DEFAULT_BRICK}
+
+    @classmethod
+    def parse(cls, name, value):
+        # "brick": a power of two >= 2, written as an integer
+        try:
+            brick = int(value)
+        except (TypeError, ValueError):
+            brick = 0
+        if brick < 2 or brick & (brick - 1) or str(value).strip() != str(brick):
+            raise ParameterError(f'isosurface: brick must be a power of two >= 2, got '
+                                 f'"{value}"')
+        return brick
+
+    def build(self, values, bricks):
+        # The min-max bricks stay on the CPU: the kernel reads only the distances
+        # derived from them per iso-value (set_iso)
+        self._mins, self._maxs = bricks(self.brick)
+        self.skip = BrickDistance(self.brick, self._mins.shape[::-1],
+                                  tuple(n - 1 for n in values.shape[::-1]))
+
+    def set_iso(self, iso):
+        dist = empty_distance(self._mins, self._maxs, iso).ravel()
+        self.skip.distance = dr.copy(mi.UInt8(dist)) if dr.is_jit_v(mi.Float) else dist

@@ -2,11 +2,11 @@
 
 The ray (grid space, re-based at its grid entry, ``s`` in ``[0, s_end]``) samples the
 trilinear field every ``step`` cells; the first pair of samples whose values bracket the
-iso-value is the hit segment. Inside it the hit is placed by the chosen method's rule:
-the segment's middle (``midpoint``), one linear interpolation (``linear``), or a root of
-the field along the segment (every other method: Illinois regula falsi on trilinear
-samples, which converges to *a* root of the segment, the first one unless two crossings
-lie within one step).
+iso-value is the hit segment. Inside it the hit is placed by the cell method's
+``place_on_segment`` (:class:`~isomitsuba.cell.base.Method`): the segment's middle
+(``midpoint``), one linear interpolation (``linear``), or a root of the field along the
+segment (every other method: Illinois regula falsi on trilinear samples, which converges
+to *a* root of the segment, the first one unless two crossings lie within one step).
 
 By design this misses crossing pairs closer than a step (the ray steps over thin
 features: the study's "dots on the iso-surface"), so it is not a first-hit exact
@@ -18,7 +18,9 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from ..cell.marmitt import _brackets
+from ..cell.roots import brackets
+from ..errors import ParameterError
+from .base import Traversal
 
 
 @dr.syntax
@@ -43,7 +45,7 @@ def first_segment(grid, o, d, s_end, iso, step, active):
         # large that s + step rounds back to s (grids of ~2^24 steps)
         s_next = dr.minimum(mi.Float(steps + 1) * step, s_end)
         f_next = grid.sample(dr.fma(d, s_next, o), active) - iso
-        hit = active & _brackets(f_s, f_next)
+        hit = active & brackets(f_s, f_next)
         found |= hit
         lo, hi = dr.select(hit, s, lo), dr.select(hit, s_next, hi)
         f_lo, f_hi = dr.select(hit, f_s, f_lo), dr.select(hit, f_next, f_hi)
@@ -54,24 +56,33 @@ def first_segment(grid, o, d, s_end, iso, step, active):
     return found, lo, hi, f_lo, f_hi, steps
 
 
-def place_hit(grid, o, d, iso, method, lo, hi, f_lo, f_hi, active, iterations=16):
-    """The hit inside a bracketing segment, by the method's rule (see module doc)."""
-    if method == "midpoint":
-        return 0.5 * (lo + hi)
-    secant = lambda: dr.clip(dr.fma(-f_lo, (hi - lo) * dr.rcp(f_hi - f_lo), lo), lo, hi)
-    x = dr.select(f_hi == f_lo, 0.5 * (lo + hi), secant())
-    if method == "linear":
-        return x
-    # Illinois: regula falsi that halves the stale end's value, so it cannot stall
-    side = mi.Int32(0)
-    for _ in range(iterations):              # a small fixed count, unrolled
-        fx = grid.sample(dr.fma(d, x, o), active) - iso
-        same_lo = (fx <= 0) == (f_lo <= 0)
-        lo, f_lo = dr.select(same_lo, x, lo), dr.select(same_lo, fx, f_lo)
-        hi, f_hi = dr.select(same_lo, hi, x), dr.select(same_lo, f_hi, fx)
-        f_hi = dr.select(same_lo & (side == 1), 0.5 * f_hi, f_hi)
-        f_lo = dr.select(~same_lo & (side == -1), 0.5 * f_lo, f_lo)
-        side = dr.select(same_lo, mi.Int32(1), mi.Int32(-1))
-        xn = dr.select(f_hi == f_lo, 0.5 * (lo + hi), secant())
-        x = dr.select(fx == 0, x, xn)
-    return x
+class March(Traversal):
+    """The study's stepping ray: samples every ``step`` cells (0.001 .. 100), the hit
+    placed inside the first bracketing segment by the cell method. Not exact: it steps
+    over crossing pairs closer than a step."""
+
+    name = "march"
+    parameters = {"step": 0.5}
+    exact = False
+
+    @classmethod
+    def parse(cls, name, value):
+        try:
+            step = float(value)
+        except (TypeError, ValueError):
+            raise ParameterError(f'isosurface: step must be a number of cells in '
+                                 f'[0.001, 100], got "{value}"') from None
+        if not 1e-3 <= step <= 100:
+            raise ParameterError(f"isosurface: step must be in [0.001, 100] cells, got "
+                                 f"{step}")
+        return step
+
+    def find(self, grid, method, o64, d64, o, d, s_end, iso, active):
+        step = mi.Float(self.step)                       # d is a unit vector: cells
+        found, lo, hi, f_lo, f_hi, steps = first_segment(grid, o, d, s_end, iso, step,
+                                                         active)
+        s = method.place_on_segment(lambda x: grid.sample(dr.fma(d, x, o), found) - iso,
+                                    lo, hi, f_lo, f_hi)
+        cells = mi.Vector3i([n - 2 for n in grid.shape_xyz])
+        cell = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s, o))), 0, cells)
+        return found, cell, mi.Float64(s), steps

@@ -1,0 +1,99 @@
+"""The grid store: a volume's samples on the device, and the one copy of the per-cell maths
+that cell methods, normal estimators, traversals and error bounds share.
+
+Grid space: node (i, j, k) sits at the point (i, j, k) (point order X, Y, Z); cell
+(i, j, k) spans ``[i, i+1] x [j, j+1] x [k, k+1]``. Samples are stored flat in tensor order
+(Z, Y, X), x fastest. A *node index* is ``i + nx * (j + ny * k)``: a hit reports the node
+index of its cell's lowest corner as ``prim_index``, and :meth:`GridStore.cell_of` turns it
+back into the cell. Corner values are ordered ``c[i + 2j + 4k]`` for the corner at local
+offset ``(i, j, k)`` (:data:`CORNERS`), local points ``u`` lie in ``[0, 1]^3``.
+
+Importable without a Mitsuba variant: Mitsuba types are looked up when called.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+# Corner offsets in the order c[i + 2j + 4k]
+CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
+
+
+def gather(source, index, active, dtype=None):
+    """``dr.gather`` of one value per lane (``mi.Float`` unless ``dtype``); in scalar
+    variants (one ray at a time) a plain indexed read, as Dr.Jit has no scalar gather
+    into a Python number."""
+    if dr.is_jit_v(mi.Float):
+        return dr.gather(mi.Float if dtype is None else dtype, source, index, active)
+    return source[index] if active else 0
+
+
+def upload(array: np.ndarray):
+    """A flat float32 Dr.Jit buffer of ``array``: a Dr.Jit-owned copy in JIT variants
+    (arrays mapped straight from numpy get scalar gathers), a dynamic array in scalar
+    variants."""
+    flat = np.ascontiguousarray(array, dtype=np.float32).ravel()
+    if dr.is_jit_v(mi.Float):
+        return dr.copy(mi.Float(flat))
+    return dr.scalar.ArrayXf(flat)
+
+
+def trilinear(c, u):
+    """The trilinear interpolant of the corner values ``c`` (``c[i + 2j + 4k]``) at the
+    local point ``u`` in ``[0, 1]^3``: along x, then y, then z."""
+    x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
+    y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]
+    return dr.lerp(y[0], y[1], u.z)
+
+
+@dataclass
+class GridStore:
+    """Device-side samples of one grid, as every stage after the volume reads them.
+
+    ``values``: the node samples, flat in (Z, Y, X) order; ``shape_xyz``: nodes along X,
+    Y, Z; ``gradients``: per-node data a normal estimator asked for (``grid`` normals:
+    (Z, Y, X, 3) vertex gradients), else None. Traversal structures (bricks, pyramids)
+    belong to the traversal, not here.
+
+    Every field is a dataclass field: Dr.Jit rebuilds dataclasses from their fields when
+    it traces a loop, and would drop anything else.
+    """
+    values: object
+    shape_xyz: tuple             # nodes along X, Y, Z
+    gradients: object = None     # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
+
+    def node_index(self, idx):
+        """Node index of the grid point ``idx`` (a cell's lowest corner), ``mi.UInt32``."""
+        nx, ny, _ = self.shape_xyz
+        return mi.UInt32(idx.x) + nx * (mi.UInt32(idx.y) + ny * mi.UInt32(idx.z))
+
+    def cell_of(self, index):
+        """The cell (``mi.Vector3i``) whose lowest corner has node index ``index``: the
+        inverse of :meth:`node_index`."""
+        nx, ny, _ = self.shape_xyz
+        return mi.Vector3i(index % nx, (index // nx) % ny, index // (nx * ny))
+
+    def corners(self, idx, iso, active):
+        """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
+        nx, ny, _ = self.shape_xyz
+        base = self.node_index(idx)
+        return [gather(self.values, base + (i + nx * (j + ny * k)), active) - iso
+                for i, j, k in CORNERS]
+
+    def corner_gradients(self, idx, active):
+        """The 8 stored vertex gradients of cell ``idx``: ``g[m] = (gx, gy, gz)``."""
+        nx, ny, _ = self.shape_xyz
+        base = self.node_index(idx)
+        return [[gather(self.gradients, 3 * (base + (i + nx * (j + ny * k))) + a, active)
+                 for a in range(3)] for i, j, k in CORNERS]
+
+    def sample(self, p, active):
+        """The trilinear interpolant at grid-space points ``p``, clamped to the grid."""
+        hi = mi.Vector3f([n - 1 for n in self.shape_xyz])
+        p = dr.clip(p, 0, hi)
+        cell = dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(hi) - 1)
+        return trilinear(self.corners(cell, 0, active), p - mi.Vector3f(cell))

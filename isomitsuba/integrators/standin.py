@@ -1,0 +1,53 @@
+"""The ``isosurface`` plugin in Mitsuba 3.9.1: a native stand-in for each iso-surface.
+
+Mitsuba 3.9.1 cannot subclass ``mi.Shape`` from Python (its ray tracer would not call a
+Python shape), so the registered plugin returns :class:`IsoSurfaceStandIn`: a native mesh
+that carries the BSDF and the bounding box but is never hit, holding the
+:class:`~isomitsuba.shape.IsoSurface` that the project's integrators intersect
+themselves through :mod:`.bridge` (see ``docs/bridge.md``). Once ``IsoSurface`` derives
+from ``mi.Shape`` (Mitsuba after 3.9.1), this module goes and the shape registers itself.
+"""
+
+from __future__ import annotations
+
+import mitsuba as mi
+import numpy as np
+
+from ..shape import IsoSurface
+
+
+class IsoSurfaceStandIn(mi.Mesh):
+    """Native stand-in for an :class:`~isomitsuba.shape.IsoSurface` in Mitsuba 3.9.1
+    scenes.
+
+    A mesh with one degenerate triangle along the iso-surface's bounding-box diagonal:
+    it gives the scene the right bounds and carries the BSDF, but Embree never hits a
+    zero-area triangle. Integrators of this project find it in ``scene.shapes()`` and
+    use :attr:`isosurface` to intersect the real surface.
+    """
+
+    def __init__(self, props):
+        self.isosurface = IsoSurface.from_props(props)
+        mesh_props = mi.Properties()
+        for key in props.keys():            # pass the BSDF on, mark everything read
+            value = props[key]
+            if isinstance(value, mi.BSDF):
+                mesh_props["bsdf"] = value
+        name = props.id() if props.id() else "isosurface"
+        super().__init__(name, 3, 1, mesh_props)
+        if props.id():
+            self.set_id(props.id())         # so mi.traverse names it like the XML id
+        bb = self.isosurface.bbox()
+        params = mi.traverse(self)
+        # Buffer types differ between JIT and scalar variants: reuse the mesh's own
+        params["vertex_positions"] = type(params["vertex_positions"])(np.array(
+            [bb.min, 0.5 * (bb.min + bb.max), bb.max], dtype=np.float32).ravel())
+        params["faces"] = type(params["faces"])(np.array([0, 1, 2], dtype=np.uint32))
+        params.update()
+        self.isosurface.bind(self)
+
+    def __repr__(self):
+        return f"IsoSurfaceStandIn[{self.isosurface}]"
+
+
+mi.register_shape("isosurface", lambda props: IsoSurfaceStandIn(props))

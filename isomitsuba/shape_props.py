@@ -1,0 +1,134 @@
+"""The ``isosurface`` shape's properties, parsed once into typed values.
+
+:func:`parse_props` reads a ``mi.Properties`` (as the plugin system passes it) or a plain
+dict with the same keys, checks every parameter (an error names it, echoes the value and
+lists what is allowed) and returns :class:`IsoSurfaceArgs`: what the
+:class:`~isomitsuba.shape.IsoSurface` constructor takes (the pbrt-v4 ``Sphere::Create`` ->
+``Sphere(...)`` split). The parameters themselves are documented in the shape's
+docstring (:mod:`isomitsuba.shape`).
+
+Parameters of another method or traversal than the chosen one are checked by their
+owner and otherwise ignored, so that one scene template can expose them all (e.g.
+``scenes/brain.xml``); unknown names are errors.
+
+Importable without a Mitsuba variant (``mi.BSDF`` is looked up when called).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mitsuba as mi
+import numpy as np
+
+from .cell import METHODS, Method, make_method
+from .data import resolve_data_file
+from .errors import ParameterError, check_choice
+from .normals import NORMALS, NormalEstimator, make_normals
+from .traversal import TRAVERSALS, Traversal, make_traversal, parameter_owners
+from .volume import Volume, read_volume
+
+# Parameters of the intersection methods, accepted where the chosen method has them
+METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
+# Parameters of the traversals, in registry order
+TRAVERSAL_PARAMETERS = tuple(parameter_owners())
+# Options of the file readers (docs/volumes.md), passed on where the format takes them
+READER_PARAMETERS = ("dimensions", "dtype", "byteorder", "channel")
+PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal") + \
+    TRAVERSAL_PARAMETERS + ("to_world",) + METHOD_PARAMETERS + READER_PARAMETERS
+
+
+@dataclass
+class IsoSurfaceArgs:
+    """Typed constructor arguments of :class:`~isomitsuba.shape.IsoSurface`."""
+    volume: Volume
+    iso: float | None            # None: the middle of the data range
+    method: Method
+    normals: NormalEstimator
+    traversal: Traversal
+    to_world: np.ndarray         # object -> world, 4 x 4 float64
+
+
+def get(props, name, default=None):
+    """Read one property from a ``mi.Properties`` or a plain dict."""
+    if isinstance(props, dict):
+        return props.get(name, default)
+    return props[name] if name in props else default
+
+
+def check_unknown(props):
+    """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
+    for key in props.keys():
+        if key in PARAMETERS:
+            continue
+        if isinstance(props[key], mi.BSDF):
+            continue
+        raise ParameterError(
+            f'isosurface: unknown parameter "{key}"; valid parameters: '
+            f'{", ".join(PARAMETERS)} and a nested <bsdf>')
+
+
+def load_volume(props) -> Volume:
+    """The volume of ``filename`` (with the reader options) or ``data``, with ``spacing``."""
+    spacing = get(props, "spacing")
+    if spacing is not None:
+        spacing = np.array(spacing, dtype=np.float64).reshape(-1)
+    filename, data = get(props, "filename"), get(props, "data")
+    if (filename is None) == (data is None):
+        raise ParameterError('isosurface: give exactly one of "filename" and "data"')
+    if filename is not None:
+        dims = get(props, "dimensions")
+        if dims is not None:
+            try:
+                dims = tuple(int(v) for v in str(dims).replace("x", ",").split(","))
+            except ValueError:
+                dims = ()
+            if len(dims) != 3:
+                raise ParameterError(f'isosurface: dimensions must be "X,Y,Z" (or '
+                                     f'"XxYxZ"), got "{get(props, "dimensions")}"')
+        channel = get(props, "channel")
+        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
+                           shape_xyz=dims, dtype=get(props, "dtype"),
+                           byteorder=get(props, "byteorder"),
+                           channel=None if channel is None else int(channel))
+    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
+
+
+def to_world_matrix(to_world) -> np.ndarray:
+    """Object -> world as a 4 x 4 float64 array: from a Mitsuba transform, an array-like,
+    or None (identity)."""
+    if to_world is None:
+        return np.eye(4)
+    m = np.array(getattr(to_world, "matrix", to_world), dtype=np.float64)
+    m = m.reshape(4, 4) if m.size == 16 else m
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ParameterError(f"isosurface: to_world must be a finite 4x4 transform, got "
+                             f"shape {m.shape}")
+    return m
+
+
+def parse_props(props) -> IsoSurfaceArgs:
+    """Check ``props`` (``mi.Properties`` or dict) and return the typed arguments."""
+    check_unknown(props)
+    volume = load_volume(props)
+    # ---- The cell method, with its own parameters (those of the others are ignored)
+    name = check_choice("method", str(get(props, "method", "marmitt")), METHODS)
+    method = make_method(name, **{p: get(props, p) for p in METHODS[name].parameters
+                                  if get(props, p) is not None})
+    normals = make_normals(str(get(props, "normals", "exact")))
+    # ---- The traversal: every given traversal parameter is checked by its owner, the
+    # chosen traversal takes its own
+    name = check_choice("traversal", str(get(props, "traversal", "macrocell")), TRAVERSALS)
+    given = {p: get(props, p) for p in TRAVERSAL_PARAMETERS if get(props, p) is not None}
+    owners = parameter_owners()
+    for p, value in given.items():
+        owners[p].parse(p, value)
+    traversal = make_traversal(name, **{p: v for p, v in given.items()
+                                        if p in TRAVERSALS[name].parameters})
+    return IsoSurfaceArgs(volume=volume, iso=get(props, "iso"), method=method,
+                          normals=normals, traversal=traversal,
+                          to_world=to_world_matrix(get(props, "to_world")))
+
+
+__all__ = ["IsoSurfaceArgs", "PARAMETERS", "METHOD_PARAMETERS", "TRAVERSAL_PARAMETERS",
+           "READER_PARAMETERS", "parse_props", "NORMALS"]
