@@ -14,10 +14,10 @@ directly (no triangle mesh in between).
        (``name_WxHxD_dtype.raw``) or a DICOM series (a folder or one of its files); see
        ``docs/volumes.md``. Relative paths are resolved like any Mitsuba file. Exactly
        one of ``filename`` and ``data`` is required.
-   * - dimensions, dtype, byteorder
+   * - dims, dtype, byteorder
      - string
      - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
-       ``"X,Y,Z"`` samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
+       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
        ...) and ``"<"`` / ``">"``. (Default: from the file name)
    * - channel
      - integer
@@ -192,6 +192,10 @@ class IsoSurface:
         # World distance a spawned ray needs beyond 2 hit_error (see cell/base.py)
         self.spawn_floor = self.cell_method.spawn_floor * self._stretch
         self._grid = self._build_grid()
+        # Iterations a traversal loop may take (opaque: no kernel per grid size); a lane
+        # that reaches it ends with no hit and is counted (traversal_exhausted)
+        self.step_budget = self.grid_traversal.step_budget(self.volume.shape_xyz)
+        self._budget = dr.opaque(mi.UInt32, self.step_budget)
         self.set_iso(iso)
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
@@ -285,6 +289,11 @@ class IsoSurface:
         or samples for ``march``): the cost measure of the benchmarks."""
         return self._trace(ray, active)[1]
 
+    def traversal_exhausted(self, ray, active=True):
+        """Rays whose traversal loop ran out of its step budget (:attr:`step_budget`)
+        and so ended with no hit: never one unless a step fails to advance (a bug)."""
+        return self._trace(ray, active)[2]
+
     def ray_intersect_block(self, ray, cell, radius=1, active=True):
         """First hit of ``ray`` among the cells within ``radius`` cells (Chebyshev) of
         ``cell`` (the node index a hit reports as ``prim_index``), ``t = inf`` where
@@ -296,8 +305,9 @@ class IsoSurface:
         return self._trace(ray, active, box)[0]
 
     def _trace(self, ray, active, box=None):
-        """(preliminary intersection, traversal steps) of ``ray``; ``box`` (grid-space
-        corners, per lane) limits the search further to a part of the grid."""
+        """(preliminary intersection, traversal steps, budget exhausted) of ``ray``;
+        ``box`` (grid-space corners, per lane) limits the search further to a part of
+        the grid."""
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -327,8 +337,9 @@ class IsoSurface:
         o_e64 = dr.fma(d64, t_near, o64)
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         s_end = mi.Float(t_far - t_near)
-        found, cell, s_hit, steps = self.grid_traversal.find(
-            self._grid, self.cell_method, o_e64, d64, o_e, d, s_end, self._iso, active)
+        found, cell, s_hit, steps, exhausted = self.grid_traversal.find(
+            self._grid, self.cell_method, o_e64, d64, o_e, d, s_end, self._iso, active,
+            self._budget)
         s64 = t_near + s_hit
 
         # ---- Back to the world ray's parameter; keep the float32 rounding residual
@@ -346,7 +357,7 @@ class IsoSurface:
             pi.shape = dr.select(found, self._shape_ptr, self._no_shape)
         elif found and self._shape_ptr is not None:
             pi.shape = self._shape_ptr
-        return pi, dr.select(active, steps, 0)
+        return pi, dr.select(active, steps, 0), active & exhausted
 
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active

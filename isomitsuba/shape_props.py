@@ -22,18 +22,17 @@ import mitsuba as mi
 import numpy as np
 
 from .cell import METHODS, Method, make_method
-from .data import resolve_data_file
 from .errors import ParameterError, check_choice
 from .normals import NORMALS, NormalEstimator, make_normals
 from .traversal import TRAVERSALS, Traversal, make_traversal, parameter_owners
-from .volume import Volume, read_volume
+from .volume import Volume
+from .volume.params import READER_PARAMETERS, get, load_volume
 
 # Parameters of the intersection methods, accepted where the chosen method has them
 METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
 # Parameters of the traversals, in registry order
 TRAVERSAL_PARAMETERS = tuple(parameter_owners())
-# Options of the file readers (docs/volumes.md), passed on where the format takes them
-READER_PARAMETERS = ("dimensions", "dtype", "byteorder", "channel")
+# Options of the file readers (docs/volumes.md, isomitsuba.volume.params): READER_PARAMETERS
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal") + \
     TRAVERSAL_PARAMETERS + ("to_world",) + METHOD_PARAMETERS + READER_PARAMETERS
 
@@ -49,13 +48,6 @@ class IsoSurfaceArgs:
     to_world: np.ndarray         # object -> world, 4 x 4 float64
 
 
-def get(props, name, default=None):
-    """Read one property from a ``mi.Properties`` or a plain dict."""
-    if isinstance(props, dict):
-        return props.get(name, default)
-    return props[name] if name in props else default
-
-
 def check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
     for key in props.keys():
@@ -66,32 +58,6 @@ def check_unknown(props):
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
             f'{", ".join(PARAMETERS)} and a nested <bsdf>')
-
-
-def load_volume(props) -> Volume:
-    """The volume of ``filename`` (with the reader options) or ``data``, with ``spacing``."""
-    spacing = get(props, "spacing")
-    if spacing is not None:
-        spacing = np.array(spacing, dtype=np.float64).reshape(-1)
-    filename, data = get(props, "filename"), get(props, "data")
-    if (filename is None) == (data is None):
-        raise ParameterError('isosurface: give exactly one of "filename" and "data"')
-    if filename is not None:
-        dims = get(props, "dimensions")
-        if dims is not None:
-            try:
-                dims = tuple(int(v) for v in str(dims).replace("x", ",").split(","))
-            except ValueError:
-                dims = ()
-            if len(dims) != 3:
-                raise ParameterError(f'isosurface: dimensions must be "X,Y,Z" (or '
-                                     f'"XxYxZ"), got "{get(props, "dimensions")}"')
-        channel = get(props, "channel")
-        return read_volume(resolve_data_file(str(filename)), spacing=spacing,
-                           shape_xyz=dims, dtype=get(props, "dtype"),
-                           byteorder=get(props, "byteorder"),
-                           channel=None if channel is None else int(channel))
-    return Volume(np.array(data), spacing=1.0 if spacing is None else spacing)
 
 
 def to_world_matrix(to_world) -> np.ndarray:

@@ -54,14 +54,22 @@ class Traversal:
         """Rebuild what depends on the iso-value (milliseconds at most: called by
         :meth:`IsoSurface.set_iso <isomitsuba.shape.IsoSurface.set_iso>`)."""
 
-    def find(self, grid, method, o64, d64, o, d, s_end, iso, active):
+    def step_budget(self, shape_xyz) -> int:
+        """Loop iterations a walk through a grid of ``shape_xyz`` nodes may take: never
+        reached by a step that advances (``tests/test_bounds.py``); a lane that reaches
+        it ends with no hit and is counted (``IsoSurface.traversal_exhausted``)."""
+        raise NotImplementedError
+
+    def find(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
         """First hit of the rays ``o + s d`` (float32; ``o64``, ``d64``: the same in
         float64) for the cell ``method``, on the :class:`~isomitsuba.grid.GridStore`
-        ``grid`` at the (opaque) iso-value ``iso``.
+        ``grid`` at the (opaque) iso-value ``iso``, in at most ``budget`` (opaque
+        ``mi.UInt32``, :meth:`step_budget`) loop iterations.
 
-        Returns ``(found, cell, s, steps)``: where ``found``, the hit at ``s``
+        Returns ``(found, cell, s, steps, exhausted)``: where ``found``, the hit at ``s``
         (``mi.Float64``, from the entry) in ``cell`` (``mi.Vector3i``); ``steps``: the
-        loop iterations, the cost measure of the benchmarks."""
+        loop iterations, the cost measure of the benchmarks; ``exhausted``: lanes that
+        the budget ended (reported as no hit)."""
         raise NotImplementedError
 
     def describe(self) -> str:

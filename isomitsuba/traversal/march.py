@@ -15,6 +15,8 @@ traversal; its cost falls as ``1 / step``.
 
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import mitsuba as mi
 
@@ -23,11 +25,22 @@ from ..errors import ParameterError
 from .base import Traversal
 
 
+def step_budget(shape_xyz, step: float) -> int:
+    """Samples a march through a grid of ``shape_xyz`` nodes may take at ``step`` cells:
+    the clipped ray is at most the grid's diagonal long, so it ends after
+    ``ceil(diagonal / step)`` samples; twice that plus 8 leaves room for rounding."""
+    diagonal = math.sqrt(sum((n - 1) ** 2 for n in shape_xyz))
+    return 2 * math.ceil(diagonal / step) + 8
+
+
 @dr.syntax
-def first_segment(grid, o, d, s_end, iso, step, active):
+def first_segment(grid, o, d, s_end, iso, step, active, budget):
     """First segment ``[lo, hi]`` (ray parameter) whose end samples bracket ``iso``.
 
-    Returns ``(found, lo, hi, f_lo, f_hi, steps)``; ``step`` is in ray-parameter units.
+    Returns ``(found, lo, hi, f_lo, f_hi, steps, exhausted)``; ``step`` is in
+    ray-parameter units. At most ``budget`` samples (a ``mi.UInt32``, opaque:
+    :func:`step_budget`): a lane still marching then ends with no hit and
+    ``exhausted`` set.
     """
     # ------------------------- Loop state -------------------------
     s = mi.Float(0)                          # current sample
@@ -38,6 +51,7 @@ def first_segment(grid, o, d, s_end, iso, step, active):
     f_lo = mi.Float(0)
     f_hi = mi.Float(0)
     steps = mi.UInt32(0)
+    exhausted = mi.Bool(False)               # ended by the step budget
     active = mi.Bool(active)
 
     while dr.hint(active, label="isosurface_march"):
@@ -52,8 +66,11 @@ def first_segment(grid, o, d, s_end, iso, step, active):
         s, f_s = s_next, f_next
         steps += 1
         active &= (hit == False) & (s < s_end)  # noqa: E712
+        # ---- The step budget: a march that has not ended by now never will
+        exhausted = active & (steps >= budget)
+        active &= steps < budget
 
-    return found, lo, hi, f_lo, f_hi, steps
+    return found, lo, hi, f_lo, f_hi, steps, exhausted
 
 
 class March(Traversal):
@@ -77,12 +94,15 @@ class March(Traversal):
                                  f"{step}")
         return step
 
-    def find(self, grid, method, o64, d64, o, d, s_end, iso, active):
+    def step_budget(self, shape_xyz) -> int:
+        return step_budget(shape_xyz, self.step)
+
+    def find(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
         step = mi.Float(self.step)                       # d is a unit vector: cells
-        found, lo, hi, f_lo, f_hi, steps = first_segment(grid, o, d, s_end, iso, step,
-                                                         active)
+        found, lo, hi, f_lo, f_hi, steps, exhausted = first_segment(
+            grid, o, d, s_end, iso, step, active, budget)
         s = method.place_on_segment(lambda x: grid.sample(dr.fma(d, x, o), found) - iso,
                                     lo, hi, f_lo, f_hi)
         cells = mi.Vector3i([n - 2 for n in grid.shape_xyz])
         cell = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s, o))), 0, cells)
-        return found, cell, mi.Float64(s), steps
+        return found, cell, mi.Float64(s), steps, exhausted
