@@ -28,13 +28,22 @@ from .traversal import TRAVERSALS, Traversal, make_traversal, parameter_owners
 from .volume import Volume
 from .volume.params import READER_PARAMETERS, get, load_volume
 
-# Parameters of the intersection methods, accepted where the chosen method has them
+
+
+def parameters() -> tuple:
+    """Every parameter the shape takes, from the registries as they are now (a method
+    or traversal registered later brings its parameters along): the shape's own, the
+    traversals' (registry order), ``to_world``, the methods' (sorted), the readers'
+    (:mod:`isomitsuba.volume.params`)."""
+    methods = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
+    return (("filename", "data", "iso", "spacing", "method", "normals", "traversal")
+            + tuple(parameter_owners()) + ("to_world",) + methods + READER_PARAMETERS)
+
+
+# As imported (the registries' built-in entries); check_unknown uses parameters()
+PARAMETERS = parameters()
 METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
-# Parameters of the traversals, in registry order
 TRAVERSAL_PARAMETERS = tuple(parameter_owners())
-# Options of the file readers (docs/volumes.md, isomitsuba.volume.params): READER_PARAMETERS
-PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal") + \
-    TRAVERSAL_PARAMETERS + ("to_world",) + METHOD_PARAMETERS + READER_PARAMETERS
 
 
 @dataclass
@@ -50,14 +59,15 @@ class IsoSurfaceArgs:
 
 def check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
+    valid = parameters()
     for key in props.keys():
-        if key in PARAMETERS:
+        if key in valid:
             continue
         if isinstance(props[key], mi.BSDF):
             continue
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
-            f'{", ".join(PARAMETERS)} and a nested <bsdf>')
+            f'{", ".join(valid)} and a nested <bsdf>')
 
 
 def to_world_matrix(to_world) -> np.ndarray:
@@ -85,8 +95,8 @@ def parse_props(props) -> IsoSurfaceArgs:
     # ---- The traversal: every given traversal parameter is checked by its owner, the
     # chosen traversal takes its own
     name = check_choice("traversal", str(get(props, "traversal", "macrocell")), TRAVERSALS)
-    given = {p: get(props, p) for p in TRAVERSAL_PARAMETERS if get(props, p) is not None}
     owners = parameter_owners()
+    given = {p: get(props, p) for p in owners if get(props, p) is not None}
     for p, value in given.items():
         owners[p].parse(p, value)
     traversal = make_traversal(name, **{p: v for p, v in given.items()
@@ -97,4 +107,4 @@ def parse_props(props) -> IsoSurfaceArgs:
 
 
 __all__ = ["IsoSurfaceArgs", "PARAMETERS", "METHOD_PARAMETERS", "TRAVERSAL_PARAMETERS",
-           "READER_PARAMETERS", "parse_props", "NORMALS"]
+           "READER_PARAMETERS", "parameters", "parse_props", "NORMALS"]
