@@ -44,10 +44,8 @@ fresh-process test is run both with the user's warm cache (the normal case) and 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -55,31 +53,21 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from isomitsuba.study.peers import PAD_N, make_mesh, marching_cubes_world, sdf_samples
+from isomitsuba.study.report import (describe_cache, jit_summary, machine_info, print_times,
+                                     render_ms, run_timed_child, table)
+from isomitsuba.study.scenes import (BRAIN_TO_WORLD, CAMERA, FILL_DIRECTION, LIGHT, PHONG,
+                                     bsdf_dict, scene_dict, transform4f)
+
 REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-import numpy as np  # noqa: E402
-
-from isomitsuba.study.report import table  # noqa: E402
 
 # ------------------------------------------------------------------ Scene constants -----
 
-SCALE = 0.015748                     # world units per cell (2 units / 127 cells)
-# Grid (X, Y, Z) -> world: x_w = -s (z - 41.5), y_w = s (x - 63.5), z_w = -s (y - 63.5);
-# the same as brain.xml's translate / scale / rotate x -90 / rotate z 90, without the
-# ~1e-17 cos(90 deg) residues.
-TO_WORLD = np.array([[0.0, 0.0, -SCALE, 41.5 * SCALE],
-                     [SCALE, 0.0, 0.0, -63.5 * SCALE],
-                     [0.0, -SCALE, 0.0, 63.5 * SCALE],
-                     [0.0, 0.0, 0.0, 1.0]])
-CAMERA = dict(origin=[1.6, -4.0, 1.2], target=[0.1, -0.1, 0.1], up=[0.0, 0.0, 1.0], fov=24.0)
-LIGHT = dict(position=[-2.0, -3.0, 3.0], intensity=30.0)
-FILL_DIRECTION = [0.5, 1.0, -0.5]    # only brain.xml has this weak fill (fresh process)
-REFLECTANCE = [0.8, 0.6, 0.5]
-PHONG = dict(ambient=0.1, specular=0.3, exponent=32.0)
+# The scene (placement, camera, light, BSDF) and the peers: isomitsuba.study.scenes, .peers
+TO_WORLD = BRAIN_TO_WORLD
 GRAZING_COS = 0.05
-PAD_N = 128                          # sdfgrid cube edge, in nodes
 ISO_DEFAULT = "isosurface macrocell (default: b2)"
 
 TARGETS = dict(sdf_speedup=3.5, mesh_ratio=1.5, p99_cells=2e-5, iso_change_ms=10.0,
@@ -111,125 +99,26 @@ def parse_args(argv=None):
 
 # ------------------------------------------------------------------ Machine info --------
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
-def machine_info(mi, dr) -> dict:
-    from isomitsuba.preflight import find_llvm
-    try:
-        nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        nproc = str(len(os.sched_getaffinity(0)))
-    return {
-        "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "host": platform.node(),
-        "nproc": nproc,
-        "cpu": cpu_model(),
-        "python": platform.python_version(),
-        "mitsuba": mi.__version__,
-        "drjit": dr.__version__,
-        "drjit_threads": dr.thread_count(),
-        "llvm": find_llvm().describe(),
-    }
 
 
 # ------------------------------------------------------------------ Scenes --------------
 
-def scene_dict(mi, res: int, shadows: bool = False) -> dict:
-    """Camera, light and integrator shared by every peer (shapes are added per peer)."""
-    to_world = mi.ScalarTransform4f().look_at(origin=CAMERA["origin"], target=CAMERA["target"],
-                                              up=CAMERA["up"])
-    return {
-        "type": "scene",
-        "integrator": {"type": "isodirect", "shading": "phong", "shadows": shadows, **PHONG},
-        "sensor": {"type": "perspective", "fov": CAMERA["fov"], "to_world": to_world,
-                   "sampler": {"type": "independent", "sample_count": 1},
-                   "film": {"type": "hdrfilm", "width": res, "height": res,
-                            "rfilter": {"type": "box"}}},
-        "light": {"type": "point", "position": LIGHT["position"],
-                  "intensity": {"type": "rgb", "value": LIGHT["intensity"]}},
-    }
 
 
-def bsdf_dict() -> dict:
-    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": REFLECTANCE}}
 
 
-def transform4f(mi, m):
-    return mi.ScalarTransform4f(np.asarray(m, dtype=np.float32))
 
 
-def sdf_samples(volume: np.ndarray, iso: float, padded: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """``iso - volume`` (negative inside tissue, sdfgrid's convention: its normal is the
-    gradient, pointing outside) laid out for an axis-aligned sdfgrid, and its to_world.
-
-    The (Z, Y, X) volume is padded along Z to PAD_N nodes with the value of air
-    (``iso - 0 > 0``) on the z = nz-1 side, then permuted so that sdfgrid axis x' runs
-    along world +x, y' along world +y, z' along world +z:
-    ``x' = (Nz - 1) - z``, ``y' = x``, ``z' = (Ny - 1) - y``.
-    Returns the tensor (Z', Y', X') and the 4x4 sdfgrid to_world (unit cube -> world).
-    """
-    nz, ny, nx = volume.shape
-    field = (iso - volume).astype(np.float32)
-    if padded:
-        n_z = max(PAD_N, nz)
-        grid = np.full((n_z, ny, nx), iso - 0.0, dtype=np.float32)
-        grid[:nz] = field
-    else:
-        n_z, grid = nz, field
-    # A[z', y', x'] = grid[(n_z-1) - x', (ny-1) - z', y']
-    a = np.ascontiguousarray(grid[::-1, ::-1, :].transpose(1, 2, 0))
-    # World of sdfgrid node (x', y', z') = TO_WORLD @ (y', (ny-1) - z', (n_z-1) - x')
-    perm = np.array([[0, 1, 0, 0],
-                     [0, 0, -1, ny - 1],
-                     [-1, 0, 0, n_z - 1],
-                     [0, 0, 0, 1]], dtype=np.float64)
-    node_to_world = TO_WORLD @ perm
-    unit = np.diag([a.shape[2] - 1, a.shape[1] - 1, a.shape[0] - 1, 1.0])
-    return a, node_to_world @ unit
 
 
-def marching_cubes_world(volume: np.ndarray, iso: float):
-    """skimage marching cubes, converted (z, y, x) -> (x, y, z) -> world (float64 maths)."""
-    from skimage.measure import marching_cubes
-    verts, faces, normals, _ = marching_cubes(volume, level=iso)
-    xyz = verts[:, ::-1].astype(np.float64)
-    world = xyz @ TO_WORLD[:3, :3].T + TO_WORLD[:3, 3]
-    # Normals of a similarity: rotate, then normalise
-    n_world = normals[:, ::-1].astype(np.float64) @ TO_WORLD[:3, :3].T
-    n_world /= np.maximum(np.linalg.norm(n_world, axis=1, keepdims=True), 1e-30)
-    return world.astype(np.float32), faces.astype(np.uint32), n_world.astype(np.float32)
 
 
-def make_mesh(mi, name, verts, faces, normals, bsdf):
-    props = mi.Properties()
-    props["bsdf"] = bsdf
-    has_n = normals is not None
-    mesh = mi.Mesh(name, len(verts), len(faces), props, has_vertex_normals=has_n)
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(verts.ravel())
-    params["faces"] = mi.UInt32(faces.ravel())
-    if has_n:
-        params["vertex_normals"] = mi.Float(normals.ravel())
-    params.update()
-    return mesh
 
 
 # ------------------------------------------------------------------ Timing helpers ------
 
-def render_ms(mi, dr, scene, integrator=None):
-    t0 = time.perf_counter()
-    img = mi.render(scene) if integrator is None else mi.render(scene, integrator=integrator)
-    dr.eval(img)
-    dr.sync_thread()
-    return (time.perf_counter() - t0) * 1e3, img
 
 
 def time_peer_child(mi, dr, peers, args) -> int:
@@ -248,7 +137,7 @@ def time_peer_child(mi, dr, peers, args) -> int:
             render_ms(mi, dr, p["scene"], shadow_int)
         shadow_times = [render_ms(mi, dr, p["scene"], shadow_int)[0]
                         for _ in range(args.shadow_runs)]
-    print("TIMES " + json.dumps({"peer": name, "times": times, "shadow_times": shadow_times}))
+    print_times({"peer": name, "times": times, "shadow_times": shadow_times})
     return 0
 
 
@@ -257,31 +146,11 @@ def time_in_child(name, args, runs, shadows) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--time-peer", name,
            "--runs", str(runs), "--res", str(args.res), "--iso", str(args.iso),
            "--kernel-cache", "user", "--shadow-runs", str(runs if shadows else 0)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
-    for line in proc.stdout.splitlines():
-        if line.startswith("TIMES "):
-            return json.loads(line[6:])
-    raise RuntimeError(f"timing child for {name!r} failed:\n{proc.stdout}\n{proc.stderr}")
+    return run_timed_child(cmd, repr(name))
 
 
-def jit_summary(dr, history) -> dict:
-    """Totals over the JIT kernels of a kernel_history() (times in ms)."""
-    ks = [k for k in history if k.get("type") == dr.KernelType.JIT]
-    return {
-        "kernels": len(ks),
-        "compiled": sum(1 for k in ks if not k.get("cache_hit", 0)),
-        "from_disk": sum(1 for k in ks if k.get("cache_hit", 0) and k.get("cache_disk", 0)),
-        "from_memory": sum(1 for k in ks if k.get("cache_hit", 0) and not k.get("cache_disk", 0)),
-        "codegen_ms": sum(k.get("codegen_time", 0.0) for k in ks),
-        "backend_ms": sum(k.get("backend_time", 0.0) for k in ks),
-        "execution_ms": sum(k.get("execution_time", 0.0) for k in ks),
-        "all_launches": len(history),
-    }
 
 
-def describe_cache(s: dict) -> str:
-    return (f"{s['kernels']} JIT: {s['compiled']} compiled, {s['from_disk']} disk, "
-            f"{s['from_memory']} memory")
 
 
 # ------------------------------------------------------------------ Fresh process -------
@@ -304,12 +173,11 @@ if xml and os.path.exists(xml):
     except Exception as exc:
         source = 'dict (brain.xml failed: %s)' % str(exc).splitlines()[0][:120]
 if not source.startswith('scenes'):
-    sys.path.insert(0, {scripts!r})
-    import bench_core
-    d = bench_core.scene_dict(mi, {res})
+    from isomitsuba.study import scenes as sc
+    d = sc.scene_dict(mi, {res})
     d['shape'] = {{'type': 'isosurface', 'filename': 'brainsmall.den', 'iso': {iso},
-                  'to_world': bench_core.transform4f(mi, bench_core.TO_WORLD),
-                  'bsdf': bench_core.bsdf_dict()}}
+                  'to_world': sc.transform4f(mi, sc.BRAIN_TO_WORLD),
+                  'bsdf': sc.bsdf_dict()}}
     scene = mi.load_dict(d)
 t_load = time.time()
 img = mi.render(scene)
@@ -337,7 +205,7 @@ def fresh_process(python, home, res, iso) -> dict:
     text = xml.read_text() if xml.exists() else ""
     params = {k: str(v) for k, v in wanted.items() if f"${k}" in text}
     code = FRESH_CHILD.format(repo=str(REPO), xml=str(xml),
-                              params=params, scripts=str(REPO / "scripts"), res=res, iso=iso)
+                              params=params, res=res, iso=iso)
     env = dict(os.environ, HOME=home, PYTHONPATH=str(REPO))
     t_spawn = time.time()
     proc = subprocess.run([python, "-c", code], capture_output=True, text=True, env=env,

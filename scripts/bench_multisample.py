@@ -25,23 +25,20 @@ written by hand) and docs/figures/ms_*.png.
 from __future__ import annotations
 
 import argparse
-import re
 import statistics
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+import isomitsuba
+import isomitsuba.hitreuse  # noqa: F401  (registry ids)
+from isomitsuba.study import report
+from isomitsuba.study.report import jit_summary, machine_info, replace_section, table, to_srgb8
+from isomitsuba.study.scenes import project
+
 REPO = Path(__file__).resolve().parent.parent
-for p in (str(REPO), str(REPO / "scripts")):
-    if p not in sys.path:
-        sys.path.insert(0, p)
-
-import numpy as np  # noqa: E402
-
-import isomitsuba  # noqa: E402
-import isomitsuba.hitreuse  # noqa: E402,F401  (registry ids)
-from isomitsuba.study.report import table  # noqa: E402
-from isomitsuba.study.scenes import project  # noqa: E402
 
 DOC = REPO / "docs" / "results-multisample.md"
 FIGURES = REPO / "docs" / "figures"
@@ -75,23 +72,20 @@ def parse_args(argv=None):
 
 # ------------------------------------------------------------------ measuring
 def render_ms(mi, dr, scene, integrator):
-    t0 = time.perf_counter()
-    img = mi.render(scene, integrator=integrator)
-    dr.eval(img)
-    dr.sync_thread()
-    return (time.perf_counter() - t0) * 1e3, np.array(img)
+    """(ms, image as numpy) of one render."""
+    ms, img = report.render_ms(mi, dr, scene, integrator)
+    return ms, np.array(img)
 
 
 def time_modes(mi, dr, scene, runs, configs) -> dict:
     """Per configuration: first render, median of ``runs`` after 2 warm-ups, JIT
     totals."""
-    import bench_core as bc
     out = {}
     for mode, props in configs.items():
         integ = mi.load_dict({"type": "multisample", **props})
         dr.kernel_history()                          # clear
         first, _ = render_ms(mi, dr, scene, integ)
-        jit = bc.jit_summary(dr, dr.kernel_history())
+        jit = jit_summary(dr, dr.kernel_history())
         render_ms(mi, dr, scene, integ)
         times = [render_ms(mi, dr, scene, integ)[0] for _ in range(runs)]
         out[mode] = {"first_ms": first, "median_ms": statistics.median(times),
@@ -99,18 +93,13 @@ def time_modes(mi, dr, scene, runs, configs) -> dict:
     return out
 
 
-def srgb8(img):
-    """8-bit sRGB values (as floats) of a linear image."""
-    lin = np.clip(img, 0, None)
-    s = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
-    return np.round(np.clip(s, 0, 1) * 255)
 
 
 def errors(mi, scene, ref, ref_seen, small_ids, all_ids, spp, configs) -> dict:
     """Per configuration: image, RMSE, % pixels differing, objects lost, rays and
     candidates."""
     out = {}
-    ref8 = srgb8(ref)
+    ref8 = to_srgb8(ref).astype(np.int16)
     pixels = ref.shape[0] * ref.shape[1]
     for mode, props in configs.items():
         integ = mi.load_dict({"type": "multisample", "record_hits": True, **props})
@@ -122,7 +111,7 @@ def errors(mi, scene, ref, ref_seen, small_ids, all_ids, spp, configs) -> dict:
             "image": img,
             "seen": seen,
             "rmse": float(np.sqrt(np.mean((img - ref) ** 2))),
-            "differ_pct": float(100 * np.mean(np.abs(srgb8(img) - ref8).max(axis=2)
+            "differ_pct": float(100 * np.mean(np.abs(to_srgb8(img).astype(np.int16) - ref8).max(axis=2)
                                               > DIFF_LEVELS)),
             "small_lost": len((ref_seen & small_ids) - seen),
             "small_seen_ref": len(ref_seen & small_ids),
@@ -220,7 +209,7 @@ def crops(mi, results, path):
                                            ("hit-reuse", err["hitreuse"]["image"]),
                                            ("fallback", err["fallback"]["image"]))):
             ax = axes[row, col]
-            ax.imshow(srgb8(img[y0:y0 + 2 * half, x0:x0 + 2 * half]) / 255,
+            ax.imshow(to_srgb8(img[y0:y0 + 2 * half, x0:x0 + 2 * half]) / 255,
                       interpolation="nearest")
             ax.set_xticks([]), ax.set_yticks([])
             if row == 0:
@@ -255,15 +244,7 @@ def plot_time(results, path):
 
 
 def update_doc(text):
-    begin, end = "<!-- multisample:begin -->", "<!-- multisample:end -->"
-    old = DOC.read_text() if DOC.exists() else "# Multisampling with hit reuse\n\n"
-    block = f"{begin}\n{text.rstrip()}\n{end}"
-    if begin in old:
-        new = re.sub(re.escape(begin) + ".*?" + re.escape(end), lambda m: block, old,
-                     flags=re.S)
-    else:
-        new = old.rstrip() + "\n\n" + block + "\n"
-    DOC.write_text(new)
+    replace_section(DOC, "multisample", text, title="Multisampling with hit reuse")
 
 
 def mode_rows(times, errs, label):
@@ -290,10 +271,9 @@ def main(argv=None) -> int:
     import drjit as dr
     import mitsuba as mi
 
-    import bench_core as bc
     from isomitsuba.objectscene import object_scene
 
-    machine = bc.machine_info(mi, dr)
+    machine = machine_info(mi, dr)
     print(f"# {machine}")
     ns = [int(v) for v in args.objects.split(",")]
     results = {}

@@ -15,22 +15,22 @@ Writes docs/figures/gt_brain_*.png and the brain section of docs/groundtruth.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from isomitsuba.study import scenes as sc
+from isomitsuba.study.groundtruth import compare_hits, error_maps_figure, first_hits, side_by_side
+from isomitsuba.study.peers import sdf_samples
+from isomitsuba.study.report import (cpu_model, print_times, render_ms, replace_section,
+                                     run_timed_child, table)
+
 REPO = Path(__file__).resolve().parent.parent
-for p in (str(REPO), str(REPO / "scripts")):
-    if p not in sys.path:
-        sys.path.insert(0, p)
-
-import numpy as np  # noqa: E402
-
-import bench_core as bc  # noqa: E402
-import groundtruth_sphere as gs  # noqa: E402
+DOC = REPO / "docs" / "groundtruth.md"
+FIG = REPO / "docs" / "figures"
 
 MAX_DEPTH = 6
 FLOOR_Z = -1.02          # the head spans world z in [-1, 1]
@@ -52,7 +52,7 @@ def parse_args(argv=None):
 def build(mi, kind, res, spp, iso, floor=True):
     from isomitsuba.data import brainsmall_path
     from isomitsuba.volume import read_volume
-    d = bc.scene_dict(mi, res)
+    d = sc.scene_dict(mi, res)
     d["integrator"] = {"type": "isopath", "max_depth": MAX_DEPTH}
     d["sensor"]["sampler"] = {"type": "independent", "sample_count": spp}
     if floor:
@@ -62,12 +62,12 @@ def build(mi, kind, res, spp, iso, floor=True):
     path = brainsmall_path()
     if kind == "iso":
         d["head"] = {"type": "isosurface", "filename": path, "iso": iso,
-                     "to_world": bc.transform4f(mi, bc.TO_WORLD), "bsdf": bc.bsdf_dict()}
+                     "to_world": sc.transform4f(mi, sc.BRAIN_TO_WORLD), "bsdf": sc.bsdf_dict()}
     else:
         volume = read_volume(path).data.astype(np.float32)
-        a, m = bc.sdf_samples(volume, iso)
+        a, m = sdf_samples(volume, iso)
         d["head"] = {"type": "sdfgrid", "grid": mi.TensorXf(a[..., None]), "normals": "analytic",
-                     "to_world": bc.transform4f(mi, m), "bsdf": bc.bsdf_dict()}
+                     "to_world": sc.transform4f(mi, m), "bsdf": sc.bsdf_dict()}
     return mi.load_dict(d)
 
 
@@ -79,10 +79,10 @@ def child(args):
     t0 = time.perf_counter()
     scene = build(mi, args.time_child, args.res, args.spp, args.iso)
     build_s = time.perf_counter() - t0
-    first_ms, _ = bc.render_ms(mi, dr, scene)          # warm-up (includes JIT)
-    times = [bc.render_ms(mi, dr, scene)[0] for _ in range(args.runs)]
-    print("TIMES " + json.dumps({"kind": args.time_child, "build_s": build_s,
-                                 "first_ms": first_ms, "times": times}), flush=True)
+    first_ms, _ = render_ms(mi, dr, scene)          # warm-up (includes JIT)
+    times = [render_ms(mi, dr, scene)[0] for _ in range(args.runs)]
+    print_times({"kind": args.time_child, "build_s": build_s, "first_ms": first_ms,
+                 "times": times})
     return 0
 
 
@@ -90,11 +90,7 @@ def time_in_child(kind, args):
     cmd = [sys.executable, str(Path(__file__).resolve()), "--time-child", kind,
            "--res", str(args.res), "--spp", str(args.spp), "--runs", str(args.runs),
            "--iso", str(args.iso)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
-    for line in proc.stdout.splitlines():
-        if line.startswith("TIMES "):
-            return json.loads(line[6:])
-    raise RuntimeError(f"timing child {kind} failed:\n{proc.stdout}\n{proc.stderr}")
+    return run_timed_child(cmd, kind)
 
 
 def main(argv=None):
@@ -127,20 +123,20 @@ def main(argv=None):
     isomitsuba.set_variant("llvm_ad_rgb")
     import drjit as dr
     import mitsuba as mi
-    gs.FIG.mkdir(parents=True, exist_ok=True)
+    FIG.mkdir(parents=True, exist_ok=True)
 
     # ---- geometry on pixel-centre rays, head-only scenes
-    g_iso = gs.first_hits(mi, dr, build(mi, "iso", args.geo_res, 1, args.iso, floor=False), args.geo_res)
-    g_sdf = gs.first_hits(mi, dr, build(mi, "sdf", args.geo_res, 1, args.iso, floor=False), args.geo_res)
-    dt, ang, mism, s = gs.compare_hits(g_iso, g_sdf, bc.SCALE)
-    gs.error_maps_figure(gs.FIG / "gt_brain_err.png", dt, ang, mism, bc.SCALE,
+    g_iso = first_hits(mi, dr, build(mi, "iso", args.geo_res, 1, args.iso, floor=False), args.geo_res)
+    g_sdf = first_hits(mi, dr, build(mi, "sdf", args.geo_res, 1, args.iso, floor=False), args.geo_res)
+    dt, ang, mism, s = compare_hits(g_iso, g_sdf, sc.SCALE)
+    error_maps_figure(FIG / "gt_brain_err.png", dt, ang, mism, sc.SCALE,
                          f"BrainSmall iso {args.iso:g}: isosurface vs sdfgrid (analytic), {args.geo_res}^2 pixel centres")
     print(s, flush=True)
 
     # ---- images: full scenes, same spp and seed
     img_i = np.array(mi.render(build(mi, "iso", args.res, args.spp, args.iso), seed=0))
     img_s = np.array(mi.render(build(mi, "sdf", args.res, args.spp, args.iso), seed=0))
-    mean_d, p99_d = gs.side_by_side(gs.FIG / "gt_brain_pt.png", img_i, img_s,
+    mean_d, p99_d = side_by_side(FIG / "gt_brain_pt.png", img_i, img_s,
                                     "isosurface (isopath)", "sdfgrid analytic (isopath)",
                                     f"BrainSmall + floor, isopath max_depth {MAX_DEPTH}, {args.res}^2, {args.spp} spp, seed 0")
 
@@ -156,13 +152,13 @@ def main(argv=None):
     print(line, flush=True)
 
     c = s["cell"]
-    geo = gs.table(["px both hit", "iso only", "sdfgrid only", "depth med (cells)", "depth p99 (cells)",
+    geo = table(["px both hit", "iso only", "sdfgrid only", "depth med (cells)", "depth p99 (cells)",
                     "depth max (cells)", "depth mean (cells)", "normal mean (deg)", "normal p99 (deg)",
                     "normal max (deg)"],
                    [[s["both"], s["only_iso"], s["only_native"], f"{s['dt_med']/c:.3e}",
                      f"{s['dt_p99']/c:.3e}", f"{s['dt_max']/c:.3e}", f"{s['dt_mean']/c:.3e}",
                      f"{s['ang_mean']:.3f}", f"{s['ang_p99']:.3f}", f"{s['ang_max']:.3f}"]])
-    tim = gs.table(["scene", "build s (median)", "warm-up render ms (median)", "timed renders ms (by round)",
+    tim = table(["scene", "build s (median)", "warm-up render ms (median)", "timed renders ms (by round)",
                     "per-round medians ms", "median ms"],
                    [["isosurface (macrocell)", f"{t_iso['build_s']:.2f}", f"{t_iso['first_ms']:.0f}",
                      " / ".join(", ".join(f"{t:.0f}" for t in r["times"]) for r in res_t["iso"]),
@@ -174,19 +170,19 @@ def main(argv=None):
 
 Command: `{command}`
 
-Machine: {bc.cpu_model()}, {os.cpu_count()} CPUs, Dr.Jit threads {dr.thread_count()},
+Machine: {cpu_model()}, {os.cpu_count()} CPUs, Dr.Jit threads {dr.thread_count()},
 Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}, variant llvm_ad_rgb.
 
-Scene: the bench_core placement and camera (`bc.TO_WORLD`, fov {bc.CAMERA['fov']}, origin
-{bc.CAMERA['origin']}), iso {args.iso:g}, point light {bc.LIGHT['position']} intensity
-{bc.LIGHT['intensity']}, a diffuse (0.5) `rectangle` floor 8x8 at z = {FLOOR_Z}, both heads
-diffuse {bc.REFLECTANCE}; integrator `isopath` max_depth {MAX_DEPTH} for both; sampler
+Scene: the bench_core placement and camera (`sc.BRAIN_TO_WORLD`, fov {sc.CAMERA['fov']}, origin
+{sc.CAMERA['origin']}), iso {args.iso:g}, point light {sc.LIGHT['position']} intensity
+{sc.LIGHT['intensity']}, a diffuse (0.5) `rectangle` floor 8x8 at z = {FLOOR_Z}, both heads
+diffuse {sc.REFLECTANCE}; integrator `isopath` max_depth {MAX_DEPTH} for both; sampler
 `independent`, box filter. The sdfgrid is `iso - volume` padded to 128^3 and permuted as in
-`bc.sdf_samples`, normals `analytic`.
+`sdf_samples`, normals `analytic`.
 
 ### Geometry (head only, {args.geo_res}^2 pixel-centre rays, `bridge.ray_intersect`)
 
-Cell = {bc.SCALE} world units. Statistics over pixels hit in both scenes.
+Cell = {sc.SCALE} world units. Statistics over pixels hit in both scenes.
 
 {geo}
 
@@ -215,7 +211,7 @@ Ratio sdfgrid / isosurface (pooled medians): {ratio:.2f}x; per round:
 {line}
 ```
 """
-    gs.update_section("brain", text)
+    replace_section(DOC, "brain", text, title="Ground truth comparisons")
     print(text)
     return 0
 

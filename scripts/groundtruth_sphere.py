@@ -13,16 +13,16 @@ section of docs/groundtruth.md.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from isomitsuba.study.groundtruth import compare_hits, error_maps_figure, first_hits, side_by_side
+from isomitsuba.study.report import replace_section, table
+
+REPO = Path(__file__).resolve().parent.parent
 
 FIG = REPO / "docs" / "figures"
 DOC = REPO / "docs" / "groundtruth.md"
@@ -33,110 +33,9 @@ CAMERA = dict(origin=[0.0, -4.0, 1.5], target=[0.0, 0.0, 0.0], up=[0.0, 0.0, 1.0
 
 # ------------------------------------------------------------ shared helpers ------------
 
-def pixel_rays(mi, dr, sensor, res):
-    """Camera rays through the pixel centres, row-major (y, x), unit directions."""
-    idx = dr.arange(mi.UInt32, res * res)
-    x, y = idx % res, idx // res
-    uv = mi.Point2f((mi.Float(x) + 0.5) / res, (mi.Float(y) + 0.5) / res)
-    ray, _ = sensor.sample_ray(0.0, 0.0, uv, mi.Point2f(0.5))
-    return ray
-
-
-def first_hits(mi, dr, scene, res):
-    """(t, n, valid) numpy arrays (res, res[, 3]) of the closest hit per pixel centre."""
-    from isomitsuba.integrators import bridge
-    ray = pixel_rays(mi, dr, scene.sensors()[0], res)
-    si = bridge.ray_intersect(scene, ray, bridge.isosurfaces(scene))
-    valid = np.array(si.is_valid()).reshape(res, res)
-    t = np.array(si.t).reshape(res, res)
-    n = np.stack([np.array(si.n[i]) for i in range(3)], -1).reshape(res, res, 3)
-    return t, n, valid
-
-
-def compare_hits(a, b, cell):
-    """Depth/normal error maps of hits a (iso) vs b (native), world cell size ``cell``."""
-    ta, na, va = a
-    tb, nb, vb = b
-    both = va & vb
-    with np.errstate(invalid="ignore"):
-        dt = np.where(both, np.abs(ta - tb), np.nan)
-    cos = np.clip(np.sum(na * nb, -1), -1.0, 1.0)
-    ang = np.where(both, np.degrees(np.arccos(cos)), np.nan)
-    d = dt[both]
-    g = ang[both]
-    stats = dict(both=int(both.sum()), only_iso=int((va & ~vb).sum()),
-                 only_native=int((vb & ~va).sum()),
-                 dt_med=float(np.median(d)), dt_p99=float(np.percentile(d, 99)),
-                 dt_max=float(d.max()), dt_mean=float(d.mean()),
-                 ang_mean=float(g.mean()), ang_p99=float(np.percentile(g, 99)),
-                 ang_max=float(g.max()), cell=cell)
-    return dt, ang, (va ^ vb), stats
-
-
-def to_srgb(img):
-    img = np.clip(np.nan_to_num(np.asarray(img, dtype=np.float64)), 0, None)
-    return np.clip(np.where(img <= 0.0031308, 12.92 * img,
-                            1.055 * np.power(img, 1 / 2.4) - 0.055), 0, 1)
-
-
-def side_by_side(path, img_a, img_b, title_a, title_b, suptitle):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    a = np.asarray(img_a)[..., :3]
-    b = np.asarray(img_b)[..., :3]
-    diff = np.abs(a - b).mean(-1)
-    fig, ax = plt.subplots(1, 3, figsize=(15, 5.3))
-    ax[0].imshow(to_srgb(a)); ax[0].set_title(title_a)
-    ax[1].imshow(to_srgb(b)); ax[1].set_title(title_b)
-    vmax = max(float(np.percentile(diff, 99.5)), 1e-6)
-    im = ax[2].imshow(diff, cmap="magma", vmin=0, vmax=vmax)
-    ax[2].set_title("|difference| (mean over RGB, linear)")
-    fig.colorbar(im, ax=ax[2], fraction=0.046)
-    for x in ax:
-        x.axis("off")
-    fig.suptitle(suptitle)
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return float(diff.mean()), float(np.percentile(diff, 99))
-
-
-def error_maps_figure(path, dt, ang, mismatch, cell, suptitle):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 3, figsize=(15, 5.0))
-    d = dt / cell
-    im = ax[0].imshow(d, cmap="viridis", vmin=0, vmax=np.nanpercentile(d, 99.5) or 1e-9)
-    ax[0].set_title("|depth_iso - depth_native| (cells)"); fig.colorbar(im, ax=ax[0], fraction=0.046)
-    im = ax[1].imshow(ang, cmap="inferno", vmin=0, vmax=np.nanpercentile(ang, 99.5) or 1e-9)
-    ax[1].set_title("normal angle (degrees)"); fig.colorbar(im, ax=ax[1], fraction=0.046)
-    ax[2].imshow(mismatch, cmap="gray_r"); ax[2].set_title(f"hit-mask mismatch ({int(mismatch.sum())} px)")
-    for x in ax:
-        x.axis("off")
-    fig.suptitle(suptitle)
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
 def update_section(name, text):
     """Replace (or append) the ``name`` section of docs/groundtruth.md between markers."""
-    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
-    old = DOC.read_text() if DOC.exists() else "# Ground truth comparisons\n\n"
-    block = f"{begin}\n{text.rstrip()}\n{end}"
-    if begin in old:
-        new = re.sub(re.escape(begin) + ".*?" + re.escape(end), lambda m: block, old, flags=re.S)
-    else:
-        new = old.rstrip() + "\n\n" + block + "\n"
-    DOC.write_text(new)
-
-
-def table(header, rows):
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out)
+    replace_section(DOC, name, text, title="Ground truth comparisons")
 
 
 # ------------------------------------------------------------ sphere ------------------

@@ -51,17 +51,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from isomitsuba.study import scenes as sc
+from isomitsuba.study.fields import ML_ALPHA, ML_FM, ml_gradient, ml_to_world, ml_volume
+from isomitsuba.study.report import (lane_utilisation, machine_info, pareto, print_times,
+                                     render_ms, run_timed_child, table, to_srgb8)
+from isomitsuba.study.scenes import pixel_rays
+
 REPO = Path(__file__).resolve().parent.parent
-for _p in (str(REPO), str(REPO / "scripts")):
-    if _p not in sys.path:
-        sys.path.insert(0, _p)
-
-import numpy as np  # noqa: E402
-
-import bench_core as bc  # noqa: E402
-from isomitsuba.study.fields import (ML_ALPHA, ML_FM, ml_gradient, ml_to_world,  # noqa: E402
-                                     ml_volume)
-from isomitsuba.study.report import lane_utilisation, pareto, table, to_srgb8  # noqa: E402
 
 # ------------------------------------------------------------------ Constants -----------
 
@@ -73,7 +71,7 @@ BRAIN_ISOS = (35.0, 65.0)
 SCHWARZE_EPS = tuple(10.0 ** e for e in range(-9, 0))
 NEUBAUER_ITERATIONS = (1, 2, 3, 8)
 MARCH_STEPS = (0.25, 0.5, 1.0)      # cells; 0.5 is the shape's default
-GRAZING_COS = bc.GRAZING_COS
+GRAZING_COS = 0.05                  # as scripts/bench_core.py counts grazing rays
 # The study's traversal timings: 512^2 on a 1.5 GHz laptop (seconds per frame)
 STUDY_SECONDS = {"march": 180.0, "octree": 14.0, "nested": 10.0}
 DEFAULTS = dict(method="marmitt", normals="exact", traversal="macrocell")
@@ -108,8 +106,8 @@ def make_datasets(keys=None) -> list:
         for iso in BRAIN_ISOS:
             key = f"brain{iso:g}"
             if wanted is None or key in wanted:
-                out.append(Dataset(key, f"BrainSmall iso {iso:g}", brain, iso, bc.TO_WORLD,
-                                   bc.CAMERA, bc.LIGHT, None,
+                out.append(Dataset(key, f"BrainSmall iso {iso:g}", brain, iso, sc.BRAIN_TO_WORLD,
+                                   sc.CAMERA, sc.LIGHT, None,
                                    "normals against the gradient of the trilinear interpolant"))
     for n in (41, 128):
         key = f"ml{n}"
@@ -195,7 +193,7 @@ def make_configs(labels=None) -> list:
 def scene_dict(mi, ds: Dataset, cfg: Config, res: int) -> dict:
     """bench_core's scene (isodirect Phong, shadows off, 1 spp) with this data set's
     camera and light and one iso-surface of configuration ``cfg``."""
-    d = bc.scene_dict(mi, res)
+    d = sc.scene_dict(mi, res)
     cam = ds.camera
     d["sensor"]["to_world"] = mi.ScalarTransform4f().look_at(
         origin=cam["origin"], target=cam["target"], up=cam["up"])
@@ -203,19 +201,11 @@ def scene_dict(mi, ds: Dataset, cfg: Config, res: int) -> dict:
     d["light"]["position"] = ds.light["position"]
     d["light"]["intensity"] = {"type": "rgb", "value": ds.light["intensity"]}
     d["shape"] = {"type": "isosurface", "data": mi.TensorXf(ds.values), "iso": ds.iso,
-                  "to_world": bc.transform4f(mi, ds.to_world), "bsdf": bc.bsdf_dict(),
+                  "to_world": sc.transform4f(mi, ds.to_world), "bsdf": sc.bsdf_dict(),
                   **cfg.params}
     return d
 
 
-def pixel_rays(mi, dr, scene, res: int):
-    """Pixel-centre camera rays of every pixel, row-major (the order of mi.render)."""
-    sensor = scene.sensors()[0]
-    idx = dr.arange(mi.UInt32, res * res)
-    pos = mi.Point2f((mi.Float(idx % res) + 0.5) / res, (mi.Float(idx // res) + 0.5) / res)
-    rays, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
-    dr.eval(rays)
-    return rays
 
 
 def subset_mask(res: int, stride: int) -> np.ndarray:
@@ -369,10 +359,10 @@ def run_dataset(mi, dr, ds: Dataset, configs: list, res: int, rounds: int, strid
         scenes[cfg.label] = mi.load_dict(scene_dict(mi, ds, cfg, res))
         out[cfg.label] = dict(cfg=cfg, build_ms=(time.perf_counter() - t0) * 1e3, times=[])
     for label, scene in scenes.items():
-        first, img = bc.render_ms(mi, dr, scene)
+        first, img = render_ms(mi, dr, scene)
         out[label].update(first_ms=first, image=to_srgb8(img))
     for scene in scenes.values():
-        bc.render_ms(mi, dr, scene)
+        render_ms(mi, dr, scene)
     log(f"  {ds.key}: {len(configs)} scenes built and warmed up")
 
     # ---- Timed renders: interleaved rounds, a fresh order each round
@@ -384,14 +374,14 @@ def run_dataset(mi, dr, ds: Dataset, configs: list, res: int, rounds: int, strid
         if alone is not None and i == rounds // 2:
             alone_ms = alone()
         for k in rng.permutation(len(labels)):
-            out[labels[k]]["times"].append(bc.render_ms(mi, dr, scenes[labels[k]])[0])
+            out[labels[k]]["times"].append(render_ms(mi, dr, scenes[labels[k]])[0])
     load.append(os.getloadavg()[0])
     for r in out.values():
         r["median_ms"] = float(np.median(r["times"]))
         r["ms"] = float(np.min(r["times"])) if stat == "min" else r["median_ms"]
 
     # ---- Reference on the camera's pixel-centre rays
-    rays = pixel_rays(mi, dr, scenes[labels[0]], res)
+    rays = pixel_rays(mi, dr, scenes[labels[0]].sensors()[0], res)
     o = np.array(rays.o, dtype=np.float64).T
     d = np.array(rays.d, dtype=np.float64).T
     maxt = np.array(rays.maxt, dtype=np.float64)
@@ -979,29 +969,22 @@ def parse_args(argv=None):
 
 def time_alone_child(mi, dr, args) -> int:
     """Child mode: one scene alone in this process, 2 warm-ups, ``--rounds`` timed."""
-    import json
     key, label = args.alone.split(":", 1)
     ds, = make_datasets([key])
     cfg, = make_configs([label])
     scene = mi.load_dict(scene_dict(mi, ds, cfg, args.res))
     for _ in range(2):
-        bc.render_ms(mi, dr, scene)
-    times = [bc.render_ms(mi, dr, scene)[0] for _ in range(args.rounds)]
-    print("TIMES " + json.dumps(times))
+        render_ms(mi, dr, scene)
+    times = [render_ms(mi, dr, scene)[0] for _ in range(args.rounds)]
+    print_times(times)
     return 0
 
 
 def time_alone(key: str, label: str, args) -> list:
     """ms of ``label`` on data set ``key``, timed in a fresh process with nothing else."""
-    import json
-    import subprocess
     cmd = [sys.executable, str(Path(__file__).resolve()), "--alone", f"{key}:{label}",
            "--res", str(args.res), "--rounds", str(args.rounds)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    for line in proc.stdout.splitlines():
-        if line.startswith("TIMES "):
-            return json.loads(line[6:])
-    raise RuntimeError(f"timing child for {key}:{label} failed:\n{proc.stderr[-2000:]}")
+    return run_timed_child(cmd, f"{key}:{label}")
 
 
 def main(argv=None) -> int:
@@ -1020,7 +1003,7 @@ def main(argv=None) -> int:
 
     command = " ".join([".venv/bin/python scripts/report_methods.py"]
                        + list(sys.argv[1:] if argv is None else argv))
-    info = bc.machine_info(mi, dr)
+    info = machine_info(mi, dr)
     width, width_src = simd_width(dr)
     datasets = make_datasets(None if args.datasets is None else args.datasets.split(","))
     configs = make_configs(None if args.configs is None else args.configs.split(","))
@@ -1088,8 +1071,8 @@ def write_report(out_path: Path, folder: Path, results: dict, figs: dict, args, 
     say("")
     say("## Setup")
     say("")
-    say(f"- **Scenes**: `isodirect` Phong (ambient {bc.PHONG['ambient']}, specular "
-        f"{bc.PHONG['specular']}, exponent {bc.PHONG['exponent']:g}), shadows off, 1 spp "
+    say(f"- **Scenes**: `isodirect` Phong (ambient {sc.PHONG['ambient']}, specular "
+        f"{sc.PHONG['specular']}, exponent {sc.PHONG['exponent']:g}), shadows off, 1 spp "
         f"(independent sampler, seed 0: every configuration sees the same jitter), box "
         f"filter, {res}x{res}. BrainSmall: `scripts/bench_core.py`'s camera, light and "
         f"grid -> world placement. Marschner-Lobb: rho = (1 - sin(pi z / 2) + alpha (1 + "

@@ -55,22 +55,22 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
                 self.nested = value
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        isos = bridge.isosurfaces(scene)
+        surfaces = bridge.isosurfaces(scene)
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
-        si = bridge.ray_intersect(scene, ray, isos, active)
+        si = bridge.ray_intersect(scene, ray, surfaces, active)
         valid = active & si.is_valid()
 
         # ---- Which iso-surface was hit (hits report its stand-in), and its cell
         which = mi.Float(0)
-        for number, iso in enumerate(isos, start=1):
-            which = dr.select(valid & (si.shape == iso.shape_ptr), number, which)
+        for number, surface in enumerate(surfaces, start=1):
+            which = dr.select(valid & (si.shape == surface.shape_ptr), number, which)
         cell = dr.select(which > 0, mi.Float(si.prim_index), -1)
         # Steps need a second trace: only when asked for
         steps = mi.Float(0)
         if any(kind == "steps" for _, kind in self.aovs):
-            for iso in isos:
-                steps += mi.Float(iso.traversal_steps(ray, active))
+            for surface in surfaces:
+                steps += mi.Float(surface.traversal_steps(ray, active))
 
         # ---- Channels
         values = {"depth": [dr.select(valid, si.t, 0)],

@@ -47,8 +47,8 @@ def clip_ray(ray, t):
     return clipped
 
 
-def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
-    """Closest surface interaction over the native shapes and the iso-surfaces ``isos``.
+def ray_intersect(scene, ray, surfaces, active=True, ray_flags=mi.RayFlags.All):
+    """Closest surface interaction over the native shapes and the iso-surfaces ``surfaces``.
 
     Scenes of iso-surfaces only skip the native query (their stand-ins are never hit).
     """
@@ -57,16 +57,16 @@ def ray_intersect(scene, ray, isos, active=True, ray_flags=mi.RayFlags.All):
         si = scene.ray_intersect(ray, ray_flags, mi.Bool(True), active)
     else:
         si = _no_hit(ray)
-    for iso in isos:
+    for surface in surfaces:
         # Only hits in front of the best one so far count
-        pi = iso.ray_intersect_preliminary(clip_ray(ray, si.t), active=active)
+        pi = surface.ray_intersect_preliminary(clip_ray(ray, si.t), active=active)
         closer = active & pi.is_valid()
-        si = dr.select(closer, iso.compute_surface_interaction(ray, pi, ray_flags,
+        si = dr.select(closer, surface.compute_surface_interaction(ray, pi, ray_flags,
                                                                active=closer), si)
     return si
 
 
-def ray_intersect_preliminary(scene, ray, isos):
+def ray_intersect_preliminary(scene, ray, surfaces):
     """Preliminary hits of ``ray`` over the whole scene: ``(native, [per iso-surface])``,
     each iso-surface's valid only where it is closer than everything before it. With
     :func:`surface_interaction`, :func:`ray_intersect` split in two, for integrators
@@ -77,37 +77,38 @@ def ray_intersect_preliminary(scene, ray, isos):
         mesh_pi = dr.zeros(mi.PreliminaryIntersection3f, dr.width(ray.o))
         mesh_pi.t = mi.Float(dr.inf)
     iso_pis, best_t = [], mesh_pi.t
-    for iso in isos:
-        ipi = iso.ray_intersect_preliminary(clip_ray(ray, best_t))
+    for surface in surfaces:
+        ipi = surface.ray_intersect_preliminary(clip_ray(ray, best_t))
         best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
         iso_pis.append(ipi)
     return mesh_pi, iso_pis
 
 
-def surface_interaction(ray, mesh_pi, iso_pis, isos):
+def surface_interaction(ray, mesh_pi, iso_pis, surfaces):
     """The surface interaction of the closest of the preliminary hits ``mesh_pi``
-    (native) and ``iso_pis`` (one per iso-surface of ``isos``, each valid only where it
+    (native) and ``iso_pis`` (one per iso-surface of ``surfaces``, each valid only where it
     is the closest so far, as :func:`ray_intersect_preliminary` returns them)."""
     si = mesh_pi.compute_surface_interaction(ray, mi.RayFlags.All, mesh_pi.is_valid())
     si.t = dr.select(mesh_pi.is_valid(), si.t, dr.inf)
-    for iso, ipi in zip(isos, iso_pis):
+    for surface, ipi in zip(surfaces, iso_pis):
         closer = ipi.is_valid()
-        si = dr.select(closer, iso.compute_surface_interaction(ray, ipi, active=closer), si)
+        si = dr.select(closer, surface.compute_surface_interaction(ray, ipi, active=closer),
+                       si)
     # Escaped rays carry the world -d, as Mitsuba's own interactions do
     si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
     return si
 
 
-def ray_test(scene, ray, isos, active=True):
+def ray_test(scene, ray, surfaces, active=True):
     """Whether anything, native or iso-surface, blocks ``ray`` within ``[0, ray.maxt]``."""
     active = mi.Bool(active)
     hit = scene.ray_test(ray, active) if has_native_shapes(scene) else mi.Bool(False)
-    for iso in isos:
-        hit |= iso.ray_test(ray, active & ~hit)
+    for surface in surfaces:
+        hit |= surface.ray_test(ray, active & ~hit)
     return hit
 
 
-def spawn_offset(si, isos):
+def spawn_offset(si, surfaces):
     """How far rays spawned from ``si`` start off the surface (world units, along the
     normal): Mitsuba's ``(1 + max|p|) * RayEpsilon`` on native shapes; on iso-surfaces
     twice the hit's error bound (:meth:`IsoSurface.hit_error`; it is first order, and
@@ -119,9 +120,10 @@ def spawn_offset(si, isos):
     if not dr.is_jit_v(mi.Float):
         return mag
     reg = dr.reinterpret_array(mi.UInt32, si.shape)
-    for iso in isos:
-        mine = si.is_valid() & (reg == dr.reinterpret_array(mi.UInt32, iso.shape_ptr))
-        mag = dr.select(mine, dr.maximum(2 * iso.hit_error(si, mine), iso.spawn_floor), mag)
+    for surface in surfaces:
+        mine = si.is_valid() & (reg == dr.reinterpret_array(mi.UInt32, surface.shape_ptr))
+        mag = dr.select(mine, dr.maximum(2 * surface.hit_error(si, mine),
+                                         surface.spawn_floor), mag)
     return mag
 
 
@@ -130,20 +132,20 @@ def _origin(si, d, mag):
     return dr.fma(side * mag, mi.Vector3f(si.n), si.p)
 
 
-def spawn_ray(si, d, isos, offset=None):
+def spawn_ray(si, d, surfaces, offset=None):
     """``si.spawn_ray(d)``, with the origin moved off iso-surfaces by
     :func:`spawn_offset` (or the precomputed ``offset``)."""
-    if not isos or not dr.is_jit_v(mi.Float):
+    if not surfaces or not dr.is_jit_v(mi.Float):
         return si.spawn_ray(d)
-    mag = spawn_offset(si, isos) if offset is None else offset
+    mag = spawn_offset(si, surfaces) if offset is None else offset
     return mi.Ray3f(_origin(si, d, mag), d, si.time, si.wavelengths)
 
 
-def spawn_ray_to(si, p, isos, offset=None):
+def spawn_ray_to(si, p, surfaces, offset=None):
     """``si.spawn_ray_to(p)`` (a segment ending short of ``p``), with the origin moved
     off iso-surfaces by :func:`spawn_offset` (or the precomputed ``offset``)."""
-    if not isos or not dr.is_jit_v(mi.Float):
+    if not surfaces or not dr.is_jit_v(mi.Float):
         return si.spawn_ray_to(p)
-    mag = spawn_offset(si, isos) if offset is None else offset
+    mag = spawn_offset(si, surfaces) if offset is None else offset
     o = _origin(si, p - si.p, mag)
     return mi.Ray3f(o, p - o, 1 - SHADOW_EPSILON, si.time, si.wavelengths)

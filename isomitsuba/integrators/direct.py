@@ -60,15 +60,16 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         self.hide_emitters = props.get("hide_emitters", False)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        isos = bridge.isosurfaces(scene)
+        surfaces = bridge.isosurfaces(scene)
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
 
         # ---------------------- Primary hit over all shapes ----------------------
-        si = bridge.ray_intersect(scene, ray, isos, active)
-        return self.shade(scene, sampler, ray, si, isos, active), active & si.is_valid(), []
+        si = bridge.ray_intersect(scene, ray, surfaces, active)
+        return (self.shade(scene, sampler, ray, si, surfaces, active), active & si.is_valid(),
+                [])
 
-    def shade(self, scene, sampler, ray, si, isos, active=True):
+    def shade(self, scene, sampler, ray, si, surfaces, active=True):
         """Radiance towards ``ray`` from its hit ``si`` (found by any means: the
         ``multisample`` integrator shades its candidate hits with this)."""
         valid = mi.Bool(active) & si.is_valid()
@@ -80,28 +81,28 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
 
         bsdf = si.bsdf(ray)
         if self.shading == "phong":
-            result += self._phong(scene, sampler, si, bsdf, ray, isos, valid)
+            result += self._phong(scene, sampler, si, bsdf, ray, surfaces, valid)
         else:
-            result += self._bsdf(scene, sampler, si, bsdf, isos, valid)
+            result += self._bsdf(scene, sampler, si, bsdf, surfaces, valid)
         return result
 
-    def _visible(self, scene, si, ds, isos, active, offset):
+    def _visible(self, scene, si, ds, surfaces, active, offset):
         """Shadow test from ``si`` to the emitter sample ``ds``."""
         if not self.shadows:
             return active
-        shadow = bridge.spawn_ray_to(si, ds.p, isos, offset)
-        return active & ~bridge.ray_test(scene, shadow, isos, active)
+        shadow = bridge.spawn_ray_to(si, ds.p, surfaces, offset)
+        return active & ~bridge.ray_test(scene, shadow, surfaces, active)
 
-    def _phong(self, scene, sampler, si, bsdf, ray, isos, active):
+    def _phong(self, scene, sampler, si, bsdf, ray, surfaces, active):
         # ---------------------- Phong local illumination -------------------------
         base = bsdf.eval_diffuse_reflectance(si, active)
         view = -ray.d
         n = dr.select(dr.dot(si.n, view) < 0, -si.n, si.n)     # two-sided
         result = self.ambient * base
-        offset = bridge.spawn_offset(si, isos) if self.shadows else None
+        offset = bridge.spawn_offset(si, surfaces) if self.shadows else None
         for emitter in scene.emitters():
             ds, light = emitter.sample_direction(si, sampler.next_2d(active), active)
-            lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0), offset)
+            lit = self._visible(scene, si, ds, surfaces, active & (ds.pdf > 0), offset)
             cos_l = dr.dot(n, ds.d)
             lit &= cos_l > 0
             refl = 2 * cos_l * n - ds.d
@@ -109,12 +110,12 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
             result += dr.select(lit, light * (base * cos_l + self.specular * highlight), 0)
         return result
 
-    def _bsdf(self, scene, sampler, si, bsdf, isos, active):
+    def _bsdf(self, scene, sampler, si, bsdf, surfaces, active):
         # ---------------------- BSDF under one sampled emitter -------------------
         ctx = mi.BSDFContext()
         ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(active), False,
                                                        active)
-        lit = self._visible(scene, si, ds, isos, active & (ds.pdf > 0), None)
+        lit = self._visible(scene, si, ds, surfaces, active & (ds.pdf > 0), None)
         value = bsdf.eval(ctx, si, si.to_local(ds.d), lit)
         return dr.select(lit, value * em_weight, 0)
 

@@ -105,7 +105,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         if spp:
             sampler.set_sample_count(spp)
         spp = 1 if self.mode == "single" else sampler.sample_count()
-        isos = bridge.isosurfaces(scene)
+        surfaces = bridge.isosurfaces(scene)
         self.stats = {"mode": self.mode, "spp": spp, "fallback_rays": 0,
                       "candidates_tested": 0.0, "table_s": 0.0}
         seen = None
@@ -116,7 +116,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         reuse = self.mode in ("hitreuse", "fallback")
         if reuse:
             table = self._triangles(scene)
-            primary = self._primary(scene, sensor, film, isos, table)
+            primary = self._primary(scene, sensor, film, surfaces, table)
 
         # Samples go into the film through its reconstruction filter, as in Mitsuba's
         # SamplingIntegrator (a box filter gives the study's plain average)
@@ -133,10 +133,10 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
                       else mi.Point2f(sampler.next_2d()))
             ray, position = self._camera_ray(sensor, film, pixel, offset)
             if reuse:
-                si = self._reuse(scene, ray, pixel, width, height, isos, table, primary)
+                si = self._reuse(scene, ray, pixel, width, height, surfaces, table, primary)
             else:
-                si = bridge.ray_intersect(scene, ray, isos)
-            color = mi.Color3f(self.shader.shade(scene, sampler, ray, si, isos))
+                si = bridge.ray_intersect(scene, ray, surfaces)
+            color = mi.Color3f(self.shader.shade(scene, sampler, ray, si, surfaces))
             if seen is not None:
                 dr.scatter(seen, True, hitreuse.registry_id(si.shape), si.is_valid())
             block.put(position, ray.wavelengths, color, dr.select(si.is_valid(), 1.0, 0.0))
@@ -167,37 +167,37 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
             self.stats["table_s"] = time.perf_counter() - t0
         return self._table[1]
 
-    def _primary(self, scene, sensor, film, isos, table):
+    def _primary(self, scene, sensor, film, surfaces, table):
         """Per pixel, through its centre: the triangle hit (global index), gathered into
         the neighbourhood's candidate lists, and, for each iso-surface, the cell hit
         (node index), ``MISS`` where none."""
         width, height = (int(v) for v in film.crop_size())
         pixel = dr.arange(mi.UInt32, width * height)
         ray, _ = self._camera_ray(sensor, film, pixel, mi.Point2f(0.5))
-        si = bridge.ray_intersect(scene, ray, isos)
+        si = bridge.ray_intersect(scene, ray, surfaces)
         triangles = table.index_of(si)
         reg = hitreuse.registry_id(si.shape)
-        cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(iso.shape_ptr)),
-                           si.prim_index, hitreuse.MISS) for iso in isos]
+        cells = [dr.select(si.is_valid() & (reg == hitreuse.registry_id(surface.shape_ptr)),
+                           si.prim_index, hitreuse.MISS) for surface in surfaces]
         dr.eval(triangles, cells)
         return hitreuse.candidate_lists(triangles, width, height, self.radius,
                                         table.edges if self.edges else None), cells
 
-    def _reuse(self, scene, ray, pixel, width, height, isos, table, primary):
+    def _reuse(self, scene, ray, pixel, width, height, surfaces, table, primary):
         """The closest hit of each sub-pixel ray over its pixel's candidates; with
         ``fallback``, rays that miss them all traverse the scene."""
         (lists, count, slots), cells = primary
         mesh_pi = hitreuse.nearest_triangle(table, ray, lists, count, slots, pixel,
                                             mi.Bool(True))
         tested = dr.gather(mi.UInt32, count, pixel)
-        around = hitreuse.neighbourhood(width, height, pixel, self.radius) if isos else []
+        around = hitreuse.neighbourhood(width, height, pixel, self.radius) if surfaces else []
         iso_pis, best_t = [], mesh_pi.t
-        for iso, cell_of in zip(isos, cells):
+        for surface, cell_of in zip(surfaces, cells):
             cell = mi.UInt32(hitreuse.MISS)
             for q in around:
                 cell = dr.select(cell == hitreuse.MISS, dr.gather(mi.UInt32, cell_of, q), cell)
             has = cell != hitreuse.MISS
-            ipi = iso.ray_intersect_block(bridge.clip_ray(ray, best_t), cell, self.radius,
+            ipi = surface.ray_intersect_block(bridge.clip_ray(ray, best_t), cell, self.radius,
                                           has)
             best_t = dr.select(ipi.is_valid(), ipi.t, best_t)
             iso_pis.append(ipi)
@@ -205,10 +205,10 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         if self.record_hits:      # a sync point: not in timed renders
             self.stats["candidates_tested"] += float(dr.sum(mi.Float(tested))[0])
         if self.mode == "fallback":
-            mesh_pi, iso_pis = self._fallback(scene, ray, mesh_pi, iso_pis, isos)
-        return bridge.surface_interaction(ray, mesh_pi, iso_pis, isos)
+            mesh_pi, iso_pis = self._fallback(scene, ray, mesh_pi, iso_pis, surfaces)
+        return bridge.surface_interaction(ray, mesh_pi, iso_pis, surfaces)
 
-    def _fallback(self, scene, ray, mesh_pi, iso_pis, isos):
+    def _fallback(self, scene, ray, mesh_pi, iso_pis, surfaces):
         """Trace the rays that missed every candidate through the whole scene: only
         those (compacted), so that the fallback costs what it traces. Works on
         preliminary hits (a few values per ray), evaluated once."""
@@ -223,7 +223,7 @@ class MultisampleIntegrator(mi.SamplingIntegrator):
         if n == 0:
             return mesh_pi, iso_pis
         found = bridge.ray_intersect_preliminary(scene, dr.gather(mi.Ray3f, ray, index),
-                                                 isos)
+                                                 surfaces)
         dr.eval(found)
         rank = dr.prefix_sum(mi.UInt32(missed))          # exclusive
         merge = lambda pi, f: dr.select(missed, dr.gather(  # noqa: E731

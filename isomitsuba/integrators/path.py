@@ -58,7 +58,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        isos = bridge.isosurfaces(scene)
+        surfaces = bridge.isosurfaces(scene)
         # Configuration is resolved here, outside the traced loop
         max_depth = mi.UInt32(0xFFFFFFFF if self.max_depth < 0 else self.max_depth)
         rr_depth = mi.UInt32(self.rr_depth)
@@ -78,7 +78,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
         active = mi.Bool(active)
 
         while dr.hint(active, max_iterations=-1, label="isopath"):
-            si = bridge.ray_intersect(scene, ray, isos, active)
+            si = bridge.ray_intersect(scene, ray, surfaces, active)
 
             # ---------------------- Direct emission ----------------------
             ds = mi.DirectionSample3f(scene, si, prev_si)
@@ -96,9 +96,9 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False,
                                                            active_em)
             active_em &= ds.pdf != 0
-            offset = bridge.spawn_offset(si, isos)       # once for both spawned rays
-            blocked = bridge.ray_test(scene, bridge.spawn_ray_to(si, ds.p, isos, offset),
-                                      isos, active_em)
+            offset = bridge.spawn_offset(si, surfaces)       # once for both spawned rays
+            blocked = bridge.ray_test(scene, bridge.spawn_ray_to(si, ds.p, surfaces, offset),
+                                      surfaces, active_em)
             active_em &= ~blocked
             wo = si.to_local(ds.d)
             bsdf_val, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, active_em)
@@ -108,7 +108,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             # ---------------------- BSDF sampling ----------------------
             bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(),
                                           active_next)
-            ray = bridge.spawn_ray(si, si.to_world(bs.wo), isos, offset)
+            ray = bridge.spawn_ray(si, si.to_world(bs.wo), surfaces, offset)
             beta *= bsdf_weight
             eta *= bs.eta
             prev_si = mi.Interaction3f(si)

@@ -47,3 +47,125 @@ def pareto(xs, ys) -> list:
             front.append(i)
             best = ys[i]
     return front
+
+
+def srgb(img) -> np.ndarray:
+    """sRGB (float64 in [0, 1]) of a linear image; NaN and negative values as 0."""
+    a = np.clip(np.nan_to_num(np.asarray(img, dtype=np.float64)), 0, None)
+    return np.clip(np.where(a <= 0.0031308, 12.92 * a, 1.055 * np.power(a, 1 / 2.4) - 0.055),
+                   0, 1)
+
+
+# ------------------------------------------------------------------ Documents -----------
+
+def replace_section(path, name: str, text: str, title: str = "") -> None:
+    """Write ``text`` between the markers ``<!-- name:begin -->`` and ``<!-- name:end -->``
+    of the markdown file ``path`` (the prose around them is kept); appended, markers
+    and all, where they are missing; a missing file starts with ``# title``."""
+    from pathlib import Path
+    path = Path(path)
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    old = path.read_text() if path.exists() else f"# {title}\n\n"
+    block = f"{begin}\n{text.rstrip()}\n{end}"
+    if begin in old and end in old:
+        head, rest = old.split(begin, 1)
+        new = head + block + rest.split(end, 1)[1]
+    else:
+        new = old.rstrip() + "\n\n" + block + "\n"
+    path.write_text(new)
+
+
+# ------------------------------------------------------------------ Machine and timing --
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` says."""
+    import platform
+    from pathlib import Path
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info(mi, dr) -> dict:
+    """Date, host, CPUs, versions and the libLLVM of a measurement, for the reports."""
+    import datetime
+    import os
+    import platform
+    import subprocess
+
+    from ..preflight import find_llvm
+    try:
+        nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        nproc = str(len(os.sched_getaffinity(0)))
+    return {
+        "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "host": platform.node(),
+        "nproc": nproc,
+        "cpu": cpu_model(),
+        "python": platform.python_version(),
+        "mitsuba": mi.__version__,
+        "drjit": dr.__version__,
+        "drjit_threads": dr.thread_count(),
+        "llvm": find_llvm().describe(),
+    }
+
+
+def render_ms(mi, dr, scene, integrator=None):
+    """``(milliseconds, image)`` of one render, evaluated and synchronised."""
+    import time
+    t0 = time.perf_counter()
+    img = mi.render(scene) if integrator is None else mi.render(scene, integrator=integrator)
+    dr.eval(img)
+    dr.sync_thread()
+    return (time.perf_counter() - t0) * 1e3, img
+
+
+def jit_summary(dr, history) -> dict:
+    """Totals over the JIT kernels of a ``dr.kernel_history()`` (times in ms)."""
+    ks = [k for k in history if k.get("type") == dr.KernelType.JIT]
+    return {
+        "kernels": len(ks),
+        "compiled": sum(1 for k in ks if not k.get("cache_hit", 0)),
+        "from_disk": sum(1 for k in ks if k.get("cache_hit", 0) and k.get("cache_disk", 0)),
+        "from_memory": sum(1 for k in ks if k.get("cache_hit", 0) and not k.get("cache_disk", 0)),
+        "codegen_ms": sum(k.get("codegen_time", 0.0) for k in ks),
+        "backend_ms": sum(k.get("backend_time", 0.0) for k in ks),
+        "execution_ms": sum(k.get("execution_time", 0.0) for k in ks),
+        "all_launches": len(history),
+    }
+
+
+def describe_cache(s: dict) -> str:
+    """One line of a :func:`jit_summary`: kernels compiled / from disk / from memory."""
+    return (f"{s['kernels']} JIT: {s['compiled']} compiled, {s['from_disk']} disk, "
+            f"{s['from_memory']} memory")
+
+
+# A timing child prints one line "TIMES {json}" on stdout; the parent parses it
+TIMES_PREFIX = "TIMES "
+
+
+def print_times(result) -> None:
+    """In a timing child: report ``result`` (JSON-serialisable) to the parent."""
+    import json
+    print(TIMES_PREFIX + json.dumps(result), flush=True)
+
+
+def run_timed_child(cmd, what: str, env=None):
+    """Run ``cmd`` (a fresh process that calls :func:`print_times`) and return what it
+    reported; a child that reports nothing raises with its output."""
+    import json
+    import os
+    import subprocess
+    proc = subprocess.run(cmd, capture_output=True, text=True,
+                          env=dict(os.environ) if env is None else env)
+    for line in proc.stdout.splitlines():
+        if line.startswith(TIMES_PREFIX):
+            return json.loads(line[len(TIMES_PREFIX):])
+    raise RuntimeError(f"timing child for {what} failed:\n{proc.stdout[-2000:]}\n"
+                       f"{proc.stderr[-2000:]}")

@@ -83,3 +83,13 @@ def project(mi, sensor, point):
     x = w / 2 - w / 2 * (q[0] / q[2]) / tan
     y = h / 2 - w / 2 * (q[1] / q[2]) / tan
     return x, y
+
+
+def pixel_rays(mi, dr, sensor, res: int):
+    """Camera rays of ``sensor`` through the centres of ``res`` x ``res`` pixels, row-major
+    (the order of ``mi.render``), evaluated."""
+    idx = dr.arange(mi.UInt32, res * res)
+    pos = mi.Point2f((mi.Float(idx % res) + 0.5) / res, (mi.Float(idx // res) + 0.5) / res)
+    rays, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
+    dr.eval(rays)
+    return rays
