@@ -1,17 +1,20 @@
 """Responsiveness of ``isomitsuba view`` in a real browser (issue 16, item 3).
 
-Starts ``isomitsuba view data/brainsmall.den`` (512 x 512) with ``ISOMITSUBA_VIEW_STATS=1``
-and headless Debian Chromium, then measures, in the page:
+Starts ``isomitsuba view data/brainsmall.den`` (512 x 512) and headless Debian Chromium,
+and measures, in the page:
 
 1. iso change -> new image: the slider is moved (an ``input`` event) and the time runs
    until the first frame reflecting that request is drawn on the canvas (page clock,
    ``performance.now``); ``--iso-changes`` changes, each waiting for the previous one.
 2. orbit frames/s: pointer events at 60 Hz drag across the image for ``--orbit-s``
    seconds; frames drawn per second during the drag, and at which resolution.
-3. kernels compiled while interacting (Dr.Jit's kernel history in the server, counted
-   from after the warm-up), over everything this script does.
-4. memory over ``--interactions`` requests (orbit, pan, zoom, iso, colour in turn, each
-   waiting for its frame): the server's resident memory and the page's JS heap.
+3. memory over ``--interactions`` requests (orbit, pan, zoom, iso, colour, still in
+   turn, each waiting for its frame): the server's resident memory (``/proc``) and the
+   page's JS heap.
+4. kernels compiled while interacting: a second server with ``ISOMITSUBA_VIEW_STATS=1``
+   (Dr.Jit's kernel history, counted from after the warm-up) replays phases 1 to 3
+   (``--kernel-interactions`` requests). The history keeps every launch's record, which
+   costs time and memory, so phases 1-3 run on a server without it.
 
 Prints the machine (CPU model, ISA flags, cores, load average), every number and a
 verdict against the issue's targets: iso <= 100 ms (median), orbit >= 15 frames/s,
@@ -92,100 +95,133 @@ def send_and_wait(driver, request_js: str) -> None:
              poll=0.002)
 
 
+KINDS = ["{type: 'camera', op: 'orbit', dx: 9, dy: 2}",
+         "{type: 'iso', surface: 0, value: 35 + Math.random() * 30}",
+         "{type: 'camera', op: 'pan', dx: 2, dy: -1}",
+         "{type: 'camera', op: 'zoom', dx: 0, dy: 30 * (Math.random() - 0.5)}",
+         "{type: 'colour', surface: 0, rgb: [Math.random(), 0.6, 0.5]}",
+         "{type: 'still'}"]
+
+
+def open_page(driver, server):
+    driver.get(server.url)
+    wait_for(driver, "window.viewer && viewer.lastFrame && viewer.lastFrame.spp >= 16")
+
+
+def iso_changes(driver, count):
+    """Move the slider ``count`` times, each after the previous change's image."""
+    for k in range(count):
+        value = 30 + (k % 2) * 30 + k * 0.1
+        driver.execute_script(
+            "const s = document.getElementById('iso'); s.value = arguments[0];"
+            "s.dispatchEvent(new Event('input'));", value)
+        wait_for(driver, f"viewer.isoLatencies.length >= {k + 1}", poll=0.002)
+    return (driver.execute_script("return viewer.isoLatencies"),
+            driver.execute_script("return viewer.isoRenderMs"))
+
+
+def orbit(driver, seconds):
+    wait_for(driver, "viewer.lastFrame.spp >= 16")
+    return driver.execute_async_script(DRAG_JS, seconds, 4)
+
+
+def interactions(driver, count, on_mark=None):
+    marks = []
+    for i in range(count):
+        send_and_wait(driver, KINDS[i % len(KINDS)])
+        if on_mark and (i + 1) % max(1, count // 10) == 0:
+            marks.append((i + 1, *on_mark()))
+    return marks
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--iso-changes", type=int, default=40)
     parser.add_argument("--orbit-s", type=float, default=4.0)
     parser.add_argument("--interactions", type=int, default=1000)
+    parser.add_argument("--kernel-interactions", type=int, default=120)
     parser.add_argument("--volume", default=str(ROOT / "data" / "brainsmall.den"))
     args = parser.parse_args()
 
     print("isomitsuba view responsiveness (scripts/bench_viewer.py)")
     for key, value in machine().items():
         print(f"  {key:8s} {value}")
-    os.environ["ISOMITSUBA_VIEW_STATS"] = "1"
+    verdicts = []
+    env = {k: v for k, v in os.environ.items() if k != "ISOMITSUBA_VIEW_STATS"}
+
+    # ---------------- Phases 1-3: a plain server
     t0 = time.perf_counter()
-    server = ViewerServer(args.volume, "--max-spp", "16")
+    server = ViewerServer(args.volume, "--max-spp", "16", env=env)
     print(f"  server   {server.url} ready in {time.perf_counter() - t0:.1f} s "
           f"(load + warm-up compile)")
     driver = chromium()
-    verdicts = []
     try:
-        driver.get(server.url)
-        wait_for(driver, "window.viewer && viewer.lastFrame && viewer.lastFrame.spp >= 16")
+        open_page(driver, server)
         size = driver.execute_script("return viewer.state.size")
         lo, hi = driver.execute_script("return viewer.state.range")
         print(f"  image    {size[0]}x{size[1]}, volume range {lo}..{hi}")
-        before = stats(server.url)
 
-        # ---------------- 1. iso change -> new image
-        for k in range(args.iso_changes):
-            value = 30 + (k % 2) * 30 + k * 0.1
-            rid = driver.execute_script(
-                "const s = document.getElementById('iso'); s.value = arguments[0];"
-                "s.dispatchEvent(new Event('input')); return viewer.nextId;", value)
-            wait_for(driver, f"viewer.isoLatencies.length >= {k + 1}", poll=0.002)
-            del rid
-        lat = driver.execute_script("return viewer.isoLatencies")
-        render = driver.execute_script("return viewer.isoRenderMs")
+        lat, render = iso_changes(driver, args.iso_changes)
         lat_sorted = sorted(lat)
         median, p90 = statistics.median(lat), lat_sorted[int(0.9 * (len(lat) - 1))]
         print(f"\n1. iso change -> image drawn ({len(lat)} changes): median {median:.1f} ms, "
               f"p90 {p90:.1f} ms, min {lat_sorted[0]:.1f}, max {lat_sorted[-1]:.1f}")
         print(f"   of which the server's render pass (render + readback, 512x512, 1 spp): "
               f"median {statistics.median(render):.1f} ms; the rest is set_iso, encoding, "
-              f"the websocket, decoding and drawing, and waiting for a refinement pass "
-              f"in flight")
+              f"the websocket, decoding and drawing")
         verdicts.append(("iso change <= 100 ms (median)", median <= ISO_TARGET_MS))
 
-        # ---------------- 2. orbit frames/s
-        wait_for(driver, "viewer.lastFrame.spp >= 16")
-        drag = driver.execute_async_script(DRAG_JS, args.orbit_s, 4)
+        drag = orbit(driver, args.orbit_s)
         fps = drag["frames"] / drag["elapsed"]
         print(f"2. orbit: {drag['frames']} frames in {drag['elapsed']:.2f} s = {fps:.1f} "
               f"frames/s while dragging at 60 Hz; frame sizes seen {drag['sizes']} "
-              f"(adaptive: the film is reduced while dragging, full {size[0]}x{size[1]} "
-              f"when still)")
+              f"(the film is reduced while dragging when frames are slow; full "
+              f"{size[0]}x{size[1]} when still)")
         verdicts.append(("orbit >= 15 frames/s", fps >= ORBIT_TARGET_FPS))
 
-        # ---------------- 4. memory over many interactions
-        kinds = ["{type: 'camera', op: 'orbit', dx: 9, dy: 2}",
-                 "{type: 'iso', surface: 0, value: 35 + Math.random() * 30}",
-                 "{type: 'camera', op: 'pan', dx: 2, dy: -1}",
-                 "{type: 'camera', op: 'zoom', dx: 0, dy: 30 * (Math.random() - 0.5)}",
-                 "{type: 'colour', surface: 0, rgb: [Math.random(), 0.6, 0.5]}",
-                 "{type: 'still'}"]
-        marks, t_start = [], time.perf_counter()
-        for i in range(args.interactions):
-            send_and_wait(driver, kinds[i % len(kinds)])
-            if (i + 1) % max(1, args.interactions // 10) == 0:
-                s = stats(server.url)
-                heap = driver.execute_script(
-                    "return performance.memory ? performance.memory.usedJSHeapSize : 0")
-                marks.append((i + 1, s["rss_mib"], heap / 2 ** 20))
+        def mark():
+            heap = driver.execute_script(
+                "return performance.memory ? performance.memory.usedJSHeapSize : 0")
+            return server.rss_mib(), heap / 2 ** 20
+        t_start = time.perf_counter()
+        marks = interactions(driver, args.interactions, mark)
         elapsed = time.perf_counter() - t_start
-        print(f"4. memory over {args.interactions} interactions ({elapsed:.1f} s, "
+        print(f"3. memory over {args.interactions} interactions ({elapsed:.1f} s, "
               f"{1000 * elapsed / args.interactions:.1f} ms per request + frame):")
         for n, rss, heap in marks:
             print(f"     after {n:5d}: server RSS {rss:8.1f} MiB, page JS heap {heap:6.1f} MiB")
         growth = marks[-1][1] - marks[0][1]
         flat = growth < 50 and growth < 0.05 * marks[0][1]
-        print(f"     server RSS growth from the first mark: {growth:+.1f} MiB")
-        verdicts.append(("memory flat", flat))
+        print(f"     server RSS growth from the first mark to the last: {growth:+.1f} MiB")
+        verdicts.append(("memory flat (server RSS)", flat))
+    finally:
+        driver.quit()
+        server.stop()
 
-        # ---------------- 3. kernels compiled while interacting
+    # ---------------- Phase 4: kernels, on a server with Dr.Jit's kernel history
+    server = ViewerServer(args.volume, "--max-spp", "16",
+                          env={**env, "ISOMITSUBA_VIEW_STATS": "1"})
+    driver = chromium()
+    try:
+        open_page(driver, server)
+        before = stats(server.url)
+        iso_changes(driver, min(args.iso_changes, 20))
+        orbit(driver, min(args.orbit_s, 2.0))
+        interactions(driver, args.kernel_interactions)
         after = stats(server.url)
         launched = after["launched"] - before["launched"]
         compiled = after["compiled"] - before["compiled"]
-        print(f"3. kernels while interacting: {launched} JIT kernel launches, "
-              f"{compiled} compiled (the rest from Dr.Jit's in-memory cache)")
+        print(f"4. kernels while interacting (iso changes, a drag, "
+              f"{args.kernel_interactions} mixed requests): {launched} JIT kernel "
+              f"launches, {compiled} compiled (the rest from Dr.Jit's in-memory cache)")
         verdicts.append(("0 kernel recompiles", compiled == 0))
     finally:
         driver.quit()
         out = server.stop()
-    compiled_log = [l for l in out.splitlines() if "kernel compiled" in l]
+    compiled_log = [line for line in out.splitlines() if "kernel compiled" in line]
     if compiled_log:
         print("  server log:", *compiled_log, sep="\n    ")
+
     print(f"\n  load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())} "
           f"(on {os.cpu_count()} cores; other work on the machine slows every number)")
     print("verdicts:")

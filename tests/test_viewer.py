@@ -146,6 +146,7 @@ def test04_bad_requests_change_nothing(brain_session, viewer_modules):
     assert s.state() == before
 
 
+@pytest.mark.slow
 def test05_export_renders_bit_for_bit(brain_session, tmp_path):
     """After orbiting, an iso change, a second surface and a colour, "export scene" gives
     an XML that ``isomitsuba render --passes N`` renders to exactly the viewer's image,
@@ -174,3 +175,35 @@ def test05_export_renders_bit_for_bit(brain_session, tmp_path):
     assert (ours.sum(axis=2) > 0).mean() > 0.1
     s.apply({"type": "remove_surface", "surface": 1})
     assert len(s.state()["surfaces"]) == 1
+
+
+@pytest.mark.slow
+def test06_scene_file_with_two_surfaces(viewer_modules, tmp_path):
+    """``isomitsuba view scenes/skin.xml``: both iso-surfaces (glass skin, opaque inside)
+    under isopath; the inner one's iso moves, and the export renders the same image.
+
+    Not bit for bit here: skin.xml's film has Mitsuba's default gaussian reconstruction
+    filter, whose samples are splatted into neighbouring pixels with atomic adds in an
+    order that varies between runs, so two ``isomitsuba render`` runs of it already
+    differ in the last bits (~1e-6). Test05 checks the exact match with a box filter."""
+    _, session, server = viewer_modules
+    s = session.Session(server.load_source(str(ROOT / "scenes" / "skin.xml")), max_spp=2)
+    try:
+        state = s.state()
+        assert [round(v["iso"]) for v in state["surfaces"]] == [30, 60]
+        assert state["integrator"] == "isopath"
+        assert state["surfaces"][0]["colour"] is None          # a dielectric, not diffuse
+        s.apply({"type": "iso", "surface": 1, "value": 75.0})
+        s.apply({"type": "camera", "op": "orbit", "dx": -30, "dy": 5})
+        s.apply({"type": "still"})
+        _refine(s)
+        xml, n = s.export_scene()
+        (tmp_path / "view.xml").write_text(xml)
+        assert cli.main(["render", str(tmp_path / "view.xml"), "-o",
+                         str(tmp_path / "cli.exr"), "--passes", str(n)]) == 0
+        ours, theirs = s.mean(), np.array(mi.Bitmap(str(tmp_path / "cli.exr")))
+        assert ours.shape == theirs.shape == (512, 512, 3)
+        assert np.allclose(ours, theirs, rtol=1e-5, atol=1e-6)
+        assert (ours.sum(axis=2) > 0.5).mean() > 0.05     # the head, not just the sky
+    finally:
+        s.close()

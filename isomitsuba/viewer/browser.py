@@ -32,11 +32,11 @@ URL_LINE = re.compile(r"at (http://127\.0\.0\.1:\d+/)")
 class ViewerServer:
     """``isomitsuba view SOURCE --no-browser --port 0 ARGS`` in a subprocess."""
 
-    def __init__(self, source, *args, timeout: float = 120):
+    def __init__(self, source, *args, timeout: float = 120, env=None):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "isomitsuba.cli", "view", str(source), "--no-browser",
              "--port", "0", *map(str, args)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         self.lines, self.url = [], None
         deadline = time.monotonic() + timeout
         while self.url is None:
@@ -51,6 +51,14 @@ class ViewerServer:
             if time.monotonic() > deadline:
                 self.stop()
                 raise TimeoutError("the viewer did not print its URL in time")
+
+    def rss_mib(self) -> float:
+        """The server's resident memory, MiB (Linux ``/proc``)."""
+        with open(f"/proc/{self.proc.pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+        return float("nan")
 
     @property
     def port(self) -> int:

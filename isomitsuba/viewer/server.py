@@ -16,7 +16,9 @@ Routes (the server binds 127.0.0.1 only; every asset is served from ``static/``)
   Dr.Jit's kernel history): JIT kernels launched and compiled since the warm-up, the
   server's resident memory (MiB) and open sessions, as JSON (``scripts/bench_viewer.py``).
 
-All rendering runs on one thread (Dr.Jit's scene objects stay on it); tabs take turns
+Refinement passes (samples 2, 3, ...) wait until no request came for
+``REFINE_DELAY_S``, so that a slider being dragged finds the render thread free. All
+rendering runs on one thread (Dr.Jit's scene objects stay on it); tabs take turns
 pass by pass, so several tabs share the two cores without interfering. A request that
 fails is reported to its tab and changes nothing; a tab closed mid-render has its
 session dropped once the pass in flight ends.
@@ -44,6 +46,8 @@ from .session import Session, ViewerError
 STATIC = Path(__file__).resolve().parent / "static"
 HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
+# Refinement passes start once no request came for this long (seconds)
+REFINE_DELAY_S = 0.15
 log = logging.getLogger("isomitsuba.viewer")
 
 
@@ -171,14 +175,27 @@ class Viewer:
         return errors, changed, frame, ack
 
     async def _render_loop(self, ws, sid, session, inbox, wake):
-        ack = None
+        loop = asyncio.get_running_loop()
+        ack, last_request = None, loop.time()
         while not ws.closed:
             if not inbox and session.idle:
                 wake.clear()
                 await wake.wait()
                 continue
+            hold = REFINE_DELAY_S - (loop.time() - last_request)
+            if not inbox and session.refining and hold > 0:
+                # Requests are still coming (a slider being dragged): keep the render
+                # thread free for the next one rather than start a refinement pass
+                wake.clear()
+                try:
+                    await asyncio.wait_for(wake.wait(), hold)
+                except asyncio.TimeoutError:
+                    pass
+                continue
             batch = inbox[:]
             del inbox[:]
+            if batch:
+                last_request = loop.time()
             if batch:
                 session.max_spp = self.max_spp        # a request re-arms a stopped one
             errors, changed, frame, last = await self.call(self._step, session, batch)

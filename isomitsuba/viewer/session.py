@@ -370,6 +370,11 @@ class Session:
         """Nothing left to render until the next request."""
         return not getattr(self, "_moving", False) and self._spp >= self.max_spp
 
+    @property
+    def refining(self) -> bool:
+        """The next pass adds a sample to a still view that already has one."""
+        return not getattr(self, "_moving", False) and 1 <= self._spp < self.max_spp
+
     def _scaled(self, scale: float) -> tuple[int, int]:
         return tuple(max(16, int(round(v * scale))) for v in self.full_size)
 

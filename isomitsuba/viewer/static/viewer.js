@@ -124,18 +124,23 @@ function drawHistogram(state) {
   const [lo, hi] = state.range, box = $("suggestions");
   box.replaceChildren();
   g.strokeStyle = "#f0c040";
-  for (const s of state.suggestions) {
-    for (const v of s.values) {
-      const x = (v - lo) / (hi - lo) * hist.width;
-      g.beginPath(); g.moveTo(x, 0); g.lineTo(x, hist.height); g.stroke();
-      const b = document.createElement("button");
-      b.type = "button"; b.className = "suggestion";
-      b.textContent = v.toPrecision(3); b.title = s.how;
-      b.style.left = `${x}px`;
-      b.onclick = () => setIso(v);
-      box.append(b);
-    }
+  const marks = state.suggestions.flatMap((s) => s.values.map((v) => ({v, how: s.how})))
+    .sort((a, b) => a.v - b.v);
+  const rowEnd = [];                                 // labels that would overlap: next row
+  for (const {v, how} of marks) {
+    const x = (v - lo) / (hi - lo) * hist.width;
+    g.beginPath(); g.moveTo(x, 0); g.lineTo(x, hist.height); g.stroke();
+    let row = rowEnd.findIndex((end) => x - 18 > end);
+    if (row < 0) { row = rowEnd.length; rowEnd.push(0); }
+    rowEnd[row] = x + 18;
+    const b = document.createElement("button");
+    b.type = "button"; b.className = "suggestion";
+    b.textContent = v.toPrecision(3); b.title = how;
+    b.style.left = `${x}px`; b.style.top = `${row * 17}px`;
+    b.onclick = () => setIso(v);
+    box.append(b);
   }
+  box.style.height = `${17 * Math.max(1, rowEnd.length) + 2}px`;
 }
 
 const toLinear = (c) => (c <= 0.04045 ? c / 12.92 : ((c + 0.055) / 1.055) ** 2.4);
