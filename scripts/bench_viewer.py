@@ -10,7 +10,7 @@ and measures, in the page:
    seconds; frames drawn per second during the drag, and at which resolution.
 3. memory over ``--interactions`` requests (orbit, pan, zoom, iso, colour, still in
    turn, each waiting for its frame): the server's resident memory (``/proc``) and the
-   page's JS heap.
+   page's JS heap (after a forced garbage collection).
 4. kernels compiled while interacting: a second server with ``ISOMITSUBA_VIEW_STATS=1``
    (Dr.Jit's kernel history, counted from after the warm-up) replays phases 1 to 3
    (``--kernel-interactions`` requests). The history keeps every launch's record, which
@@ -18,7 +18,8 @@ and measures, in the page:
 
 Prints the machine (CPU model, ISA flags, cores, load average), every number and a
 verdict against the issue's targets: iso <= 100 ms (median), orbit >= 15 frames/s,
-0 recompiles, memory flat (growth from the 10 % mark to the end < 5 % and < 50 MiB).
+0 recompiles, memory flat (server: growth from the 10 % mark to the end < 5 % and
+< 50 MiB; page: JS heap growth < 5 MiB).
 The other developers' work shares this machine: the load average is printed with the
 numbers, and the timings are only as good as that.
 
@@ -88,13 +89,6 @@ def stats(url) -> dict:
         return json.loads(r.read())
 
 
-def send_and_wait(driver, request_js: str) -> None:
-    """Send one request from the page and wait for the frame that reflects it."""
-    rid = driver.execute_script(f"return viewer.send({request_js});")
-    wait_for(driver, f"viewer.lastFrame && viewer.lastFrame.ack >= {rid}", timeout=60,
-             poll=0.002)
-
-
 KINDS = ["{type: 'camera', op: 'orbit', dx: 9, dy: 2}",
          "{type: 'iso', surface: 0, value: 35 + Math.random() * 30}",
          "{type: 'camera', op: 'pan', dx: 2, dy: -1}",
@@ -125,12 +119,32 @@ def orbit(driver, seconds):
     return driver.execute_async_script(DRAG_JS, seconds, 4)
 
 
+LOOP_JS = """
+const done = arguments[arguments.length - 1];
+const [n, start, kinds] = [arguments[0], arguments[1], arguments[2].map((k) => eval(`() => (${k})`))];
+let i = 0;
+function next() {
+  if (i >= n) { done(i); return; }
+  const id = viewer.send(kinds[(start + i++) % kinds.length]());
+  const wait = () => (viewer.lastFrame.ack >= id ? next() : setTimeout(wait, 1));
+  wait();
+}
+next();
+"""
+
+
 def interactions(driver, count, on_mark=None):
-    marks = []
-    for i in range(count):
-        send_and_wait(driver, KINDS[i % len(KINDS)])
-        if on_mark and (i + 1) % max(1, count // 10) == 0:
-            marks.append((i + 1, *on_mark()))
+    """``count`` requests in turn from KINDS, each waiting for its frame, sent by a loop
+    in the page (Selenium round trips per request would add their own garbage to the
+    page's heap); ``on_mark()`` after every tenth."""
+    marks, done = [], 0
+    chunk = max(1, count // 10)
+    while done < count:
+        n = min(chunk, count - done)
+        driver.execute_async_script(LOOP_JS, n, done, KINDS)
+        done += n
+        if on_mark:
+            marks.append((done, *on_mark()))
     return marks
 
 
@@ -154,7 +168,7 @@ def main() -> int:
     server = ViewerServer(args.volume, "--max-spp", "16", env=env)
     print(f"  server   {server.url} ready in {time.perf_counter() - t0:.1f} s "
           f"(load + warm-up compile)")
-    driver = chromium()
+    driver = chromium("--js-flags=--expose-gc")    # window.gc() before heap readings
     try:
         open_page(driver, server)
         size = driver.execute_script("return viewer.state.size")
@@ -181,6 +195,7 @@ def main() -> int:
 
         def mark():
             heap = driver.execute_script(
+                "if (window.gc) window.gc();"
                 "return performance.memory ? performance.memory.usedJSHeapSize : 0")
             return server.rss_mib(), heap / 2 ** 20
         t_start = time.perf_counter()
@@ -194,6 +209,9 @@ def main() -> int:
         flat = growth < 50 and growth < 0.05 * marks[0][1]
         print(f"     server RSS growth from the first mark to the last: {growth:+.1f} MiB")
         verdicts.append(("memory flat (server RSS)", flat))
+        heap_growth = marks[-1][2] - marks[0][2]
+        print(f"     page JS heap growth: {heap_growth:+.2f} MiB")
+        verdicts.append(("memory flat (page JS heap grows < 5 MiB)", heap_growth < 5))
     finally:
         driver.quit()
         server.stop()

@@ -232,3 +232,21 @@ def test07_file_that_does_not_load(tmp_path):
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert run.returncode == 2
     assert run.stderr.startswith("isomitsuba: error: ") and "broken.den" in run.stderr
+
+
+def test08_touch_pinch_zooms(page):
+    """Two touch pointers moving apart zoom in: the page sends zoom requests and the
+    surface grows in the image."""
+    before = refined_after_last_request(page)
+    page.execute_script("""
+        const c = document.getElementById('view'), r = c.getBoundingClientRect();
+        const ev = (type, id, x) => c.dispatchEvent(new PointerEvent(type, {pointerId: id,
+            bubbles: true, clientX: r.left + x, clientY: r.top + 256, pointerType: 'touch',
+            isPrimary: id === 1, buttons: 1}));
+        ev('pointerdown', 1, 200); ev('pointerdown', 2, 300);
+        for (let k = 1; k <= 10; k++) { ev('pointermove', 1, 200 - 8 * k);
+                                        ev('pointermove', 2, 300 + 8 * k); }
+        ev('pointerup', 1, 120); ev('pointerup', 2, 380);""")
+    wait_for(page, "viewer.sentKinds.includes('still')")
+    after = refined_after_last_request(page)
+    assert foreground(after) > 1.3 * foreground(before)

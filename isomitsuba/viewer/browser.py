@@ -25,7 +25,7 @@ CHROMEDRIVER = "/usr/bin/chromedriver"
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                   "--no-first-run", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync",
-                  "--disable-dev-shm-usage", "--window-size=1000,760")
+                  "--disable-dev-shm-usage", "--window-size=1000,820")
 URL_LINE = re.compile(r"at (http://127\.0\.0\.1:\d+/)")
 
 
@@ -78,19 +78,20 @@ class ViewerServer:
         return "".join(self.lines)
 
 
-def chromium():
-    """A headless Chromium (Selenium WebDriver) with a fresh profile; ``quit()`` it."""
+def chromium(*extra_flags):
+    """A headless Chromium (Selenium WebDriver) with a fresh profile and
+    ``CHROMIUM_FLAGS`` plus ``extra_flags``; ``quit()`` it."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for flag in CHROMIUM_FLAGS:
+    for flag in CHROMIUM_FLAGS + extra_flags:
         options.add_argument(flag)
     profile = tempfile.mkdtemp(prefix="isomitsuba-chromium-")
     options.add_argument(f"--user-data-dir={profile}")
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_script_timeout(60)
+    driver.set_script_timeout(300)
     return driver
 
 

@@ -95,6 +95,7 @@ class Session:
         self.seq = 0                         # interactions applied so far
         self.camera = None
         self.follow = document.lights_follow  # lights follow the camera
+        self._moving = False                 # a camera gesture is under way
         self.scene = None
         self._load()
 
@@ -368,12 +369,12 @@ class Session:
     @property
     def idle(self) -> bool:
         """Nothing left to render until the next request."""
-        return not getattr(self, "_moving", False) and self._spp >= self.max_spp
+        return not self._moving and self._spp >= self.max_spp
 
     @property
     def refining(self) -> bool:
         """The next pass adds a sample to a still view that already has one."""
-        return not getattr(self, "_moving", False) and 1 <= self._spp < self.max_spp
+        return not self._moving and 1 <= self._spp < self.max_spp
 
     def _scaled(self, scale: float) -> tuple[int, int]:
         return tuple(max(16, int(round(v * scale))) for v in self.full_size)
@@ -387,7 +388,7 @@ class Session:
 
     def render_pass(self) -> Frame:
         """Render the next pass (see module doc) and encode it for the page."""
-        moving = getattr(self, "_moving", False)
+        moving = self._moving
         if moving:
             w, h = self._scaled(self._drag_scale)
             seed = 0

@@ -34,6 +34,7 @@ function send(request) {
   request.id = viewer.nextId++;
   viewer.sentAt[request.id] = performance.now();
   viewer.sentKinds.push(request.type);
+  if (viewer.sentKinds.length > 200) viewer.sentKinds.splice(0, 100);   // bounded
   ws.send(JSON.stringify(request));
   return request.id;
 }
@@ -49,6 +50,11 @@ function drawFrame(meta, blob) {
     const now = performance.now();
     viewer.frames += 1;
     viewer.lastFrame = Object.assign({shownAt: now}, meta);
+    for (const id of Object.keys(viewer.sentAt)) {         // keep the pending ones only
+      if (meta.ack !== null && Number(id) < meta.ack && Number(id) !== isoPending) {
+        delete viewer.sentAt[id];
+      }
+    }
     if (isoPending !== null && meta.ack !== null && meta.ack >= isoPending) {
       viewer.isoLatencies.push(now - viewer.sentAt[isoPending]);
       viewer.isoRenderMs.push(meta.render_ms);
