@@ -157,7 +157,7 @@ def test11_npy_real_extra_axis_refused(tmp_path):
     path = tmp_path / "a.npy"
     np.save(path, np.zeros((2, 4, 5, 6), np.float32))
     with pytest.raises(VolumeDataError, match=r"expected a 3-D array .*\(2, 4, 5, 6\) "
-                                              r"\(size-1 axes beyond three are dropped\)"):
+                                              r"\(size-1 axes beyond 3 are dropped\)"):
         read_volume(path)
 
 
