@@ -11,14 +11,11 @@ applied).
 import numpy as np
 import pytest
 
-import isomitsuba
 from isomitsuba.data import brainsmall_path
 from isomitsuba.study import cases as R
+from isomitsuba.study.rays import brain_rays
 
-
-@pytest.fixture(scope="module", autouse=True)
-def variant():
-    isomitsuba.set_variant("llvm_ad_rgb")
+pytestmark = pytest.mark.usefixtures("variant")
 
 
 def family(name, n=20000, seed=3):
@@ -112,16 +109,12 @@ def test03_interpolation_error_bounds(method):
 
 
 @pytest.fixture(scope="module")
-def brain_rays():
-    import mitsuba as mi
+def brain_hits(mi):
+    """4000 unit rays at BrainSmall (iso 65.5), their first and second roots (float64
+    reference) and a tracer for shape parameters."""
     from isomitsuba.shape import IsoSurface
     from isomitsuba.reference import first_hit
-    rng = np.random.default_rng(4)
-    centre = np.array([63.5, 63.5, 41.5])
-    u = rng.normal(size=(4000, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = (centre + 150 * u).astype(np.float32)
-    d = (centre + rng.uniform(-50, 50, (4000, 3)) - o).astype(np.float32)
+    o, d = brain_rays(np.random.default_rng(4), 4000, spread=50)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     probe = IsoSurface({"filename": brainsmall_path(), "iso": 65.5})
@@ -137,7 +130,7 @@ def brain_rays():
 
 
 @pytest.mark.parametrize("step", [0.5, 2.0])
-def test04_march_bounds(brain_rays, step):
+def test04_march_bounds(brain_hits, step):
     """The march samples every ``step`` cells and refines inside the first segment with
     a sign change (16 Illinois steps). So (4000 BrainSmall rays, iso 65.5):
 
@@ -149,7 +142,7 @@ def test04_march_bounds(brain_rays, step):
       float32 ulps of s ~ 150; one Illinois step instead of 16 gives ~0.03);
     - it loses at most 5 % of the first hits at step 0.5 and 25 % at step 2 (measured
       64 and 324 of 2151: 3.0 % and 15 %)."""
-    trace, t1, t2 = brain_rays
+    trace, t1, t2 = brain_hits
     t = trace(traversal="march", step=step)
     hit, ref = np.isfinite(t), np.isfinite(t1)
     assert ref.sum() > 1500
@@ -181,3 +174,20 @@ def test05_schwarze_failure_rate_on_random_cells():
     both = np.isfinite(t) & np.isfinite(ref)
     err = np.abs(t[both] - ref[both]) * np.linalg.norm(cases.d[both], axis=1)
     assert np.percentile(err, 99) <= 1.6e-3
+
+
+def test06_march_places_hits_by_the_method_rule(brain_hits):
+    """march with ``midpoint`` puts the hit in the middle of the first segment whose
+    ends bracket the iso-value, so where that segment holds the first root alone (no
+    second root within a step), |t - root| <= step / 2 (step 2 cells; plus 1e-4 of
+    rounding); with ``linear`` on the chord, inside the segment: |t - root| <= step."""
+    trace, t1, t2 = brain_hits
+    step = 2.0
+    with np.errstate(invalid="ignore"):             # inf - inf: no root at all
+        alone = np.isfinite(t1) & ~(t2 - t1 <= step)
+    for method, bound in (("midpoint", step / 2), ("linear", step)):
+        t = trace(traversal="march", step=step, method=method)
+        assert np.isfinite(t[alone]).all()
+        err = np.abs(t[alone] - t1[alone])
+        assert err.max() <= bound + 1e-4, (method, err.max())
+        assert np.median(err) > 1e-3              # not exact: the rule, not a root

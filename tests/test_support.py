@@ -49,3 +49,30 @@ def test02_object_scene_meshes_lie_on_their_surfaces():
         outward = ((mid - centre_of(mid)) * n).sum(1)
         assert big.sum() > len(faces) // 2
         assert (outward[big] > 0).all() or (outward[big] < 0).all()
+
+
+def test03_grid_store_cell_of_inverts_node_index(mi):
+    """``GridStore.cell_of`` recovers a cell from its node index (``prim_index``) on a
+    grid with unequal axes (5 x 7 x 3 nodes; BrainSmall's 128 x 128 would not tell x's
+    stride from y's)."""
+    from isomitsuba.grid import GridStore
+    g = GridStore(values=None, shape_xyz=(5, 7, 3))
+    idx = np.stack(np.meshgrid(np.arange(4), np.arange(6), np.arange(2), indexing="ij"),
+                   -1).reshape(-1, 3)
+    cell = mi.Vector3i(idx.T.astype(np.int32))
+    back = np.array(g.cell_of(g.node_index(cell)))
+    assert np.array_equal(back.T, idx)
+
+
+def test04_pyramid_brick_sizes(mi):
+    """The documented min-max pyramids: ``octree`` depth 4 has nodes of 16, 8, 4 and 2
+    cells (coarsest first), ``nested`` factors "4,4" grids of 16^3- and 4^3-cell bricks,
+    "8,2" 16 and 2, "2,2,2" 8, 4 and 2 (isomitsuba/shape.py docstring)."""
+    from isomitsuba.shape import IsoSurface
+    data = np.random.default_rng(0).uniform(0, 1, (9, 9, 9)).astype(np.float32)
+    sizes = lambda **kw: IsoSurface({"data": data, **kw}).grid_traversal.sizes()
+    assert sizes(traversal="octree", depth=4) == (16, 8, 4, 2)
+    assert sizes(traversal="octree", depth=1) == (2,)
+    assert sizes(traversal="nested") == (16, 4)
+    assert sizes(traversal="nested", factors="8,2") == (16, 2)
+    assert sizes(traversal="nested", factors="2,2,2") == (8, 4, 2)
