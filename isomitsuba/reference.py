@@ -146,7 +146,8 @@ def _field_at(vflat: np.ndarray, shape, points: np.ndarray) -> np.ndarray:
 
 
 def _cubic_coefficients(v: np.ndarray, start: np.ndarray, step: np.ndarray):
-    """Coefficients (c0, c1, c2, c3) of ``u -> f(start + u * step)`` for u in [0, 1].
+    """Coefficients ``(a, b, c, d)`` of ``u -> f(start + u * step) = ((a u + b) u + c) u +
+    d`` for u in [0, 1]: highest degree first, as in :mod:`isomitsuba.cell.cubic`.
 
     ``v`` holds the corner values (M, 2, 2, 2), ``start`` the segment's entry point in the
     cell's local coordinates (close to [0, 1]^3) and ``step`` the segment's extent. The
@@ -172,19 +173,20 @@ def _cubic_coefficients(v: np.ndarray, start: np.ndarray, step: np.ndarray):
          for b in (0, 1) for c in (0, 1)}
     # Along y: one quadratic per c.
     h = {c: lerp_poly(g[0, c], g[1, c], wy, ey) for c in (0, 1)}
-    # Along z: the cubic.
-    return lerp_poly(h[0], h[1], wz, ez)
+    # Along z: the cubic (lerp_poly works lowest degree first)
+    return lerp_poly(h[0], h[1], wz, ez)[::-1]
 
 
 def _horner(c, u):
-    """Evaluate the cubic with coefficients ``c = (c0, c1, c2, c3)`` at ``u``."""
-    return ((c[3] * u + c[2]) * u + c[1]) * u + c[0]
+    """Evaluate the cubic with coefficients ``c = (a, b, c, d)`` at ``u``."""
+    return ((c[0] * u + c[1]) * u + c[2]) * u + c[3]
 
 
 def _derivative_roots(c) -> tuple[np.ndarray, np.ndarray]:
-    """Roots of ``c1 + 2 c2 u + 3 c3 u^2`` inside the open interval (0, 1), sorted; a
-    missing root is reported as 1.0 (a zero-length piece at the segment's end)."""
-    a, b, k = 3.0 * c[3], 2.0 * c[2], c[1]
+    """Roots of the derivative ``3 a u^2 + 2 b u + c`` of the cubic ``c = (a, b, c, d)``
+    inside the open interval (0, 1), sorted; a missing root is reported as 1.0 (a
+    zero-length piece at the segment's end)."""
+    a, b, k = 3.0 * c[0], 2.0 * c[1], c[2]
     r1 = np.full(a.shape, np.nan)
     r2 = np.full(a.shape, np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -17,11 +17,18 @@ directly (no triangle mesh in between).
    * - dims, dtype, byteorder
      - string
      - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
-       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
-       ...) and ``"<"`` / ``">"``. (Default: from the file name)
+       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``, ``uint16``,
+       ``float32``, ...) and ``"<"`` / ``">"``. (Default: from the file name)
    * - channel
      - integer
      - NRRD / NIfTI files with several channels: the one to use. (Default: refused)
+   * - nan
+     - float
+     - The value NaN and +-inf samples take, any format or ``data``. (Default: refused)
+   * - cap
+     - boolean
+     - Pad the grid by one node of the data minimum on every side, so that surfaces
+       reaching the boundary are closed there (``Volume.capped``). (Default: false)
    * - data
      - tensor
      - Samples in tensor order (Z, Y, X), e.g. ``mi.TensorXf(array)`` in a Python dict.
@@ -61,7 +68,7 @@ directly (no triangle mesh in between).
      - integer
      - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
        cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
-       (Default: 2, the fastest on BrainSmall in ``scripts/bench_core.py``)
+       (Default: 2, chosen in ``docs/results-core.md``)
    * - depth
      - integer
      - ``octree`` only: levels below the root, nodes of 2^depth ... 2 cells. (Default: 4)

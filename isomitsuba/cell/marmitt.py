@@ -74,13 +74,12 @@ def refine(k, lo, hi, margin=0.0, iterations: int = 12):
     inclusive bracket, and a Newton step that leaves it is replaced by bisection, so it
     cannot diverge. The secant start matters when the root sits at the end of a convex
     piece: from the midpoint, Newton overshoots there every time and bisection gains one
-    bit per step (one BrainSmall camera ray stopped 8.4e-3 cells early that way); from
-    the secant point it converges at once. Plain regula falsi stalls on one-sided
-    convergence. At most ``iterations`` steps, in a loop that each lane leaves once it
-    has converged (:func:`_newton`). 8 reach float32 accuracy on every BrainSmall camera
-    ray, but a root next to a derivative root (a close root pair: the flat end of its
-    piece, where Newton keeps leaving the bracket) needed 12: with 8, 37 % of such cells
-    stopped ~1e-3 short (tests/test_stability.py).
+    bit per step; from the secant point it converges at once. Plain regula falsi stalls
+    on one-sided convergence. At most ``iterations`` steps, in a loop that each lane
+    leaves once it has converged (:func:`_newton`); a root next to a derivative root (a
+    close root pair: the flat end of its piece, where Newton keeps leaving the bracket)
+    needs the most (``tests/test_stability.py``; the measurements behind the start point
+    and the count are in ``docs/methods.md``, "Measured choices").
     """
     exact_lo, exact_hi = eval_cubic(k, lo) == 0, eval_cubic(k, hi) == 0
     lo0, hi0 = lo, hi
@@ -104,7 +103,7 @@ def _newton(k, x, lo, hi, rising, iterations):
     """Safeguarded Newton from ``x`` in the inclusive bracket ``[lo, hi]``: a symbolic
     loop of at most ``iterations`` steps that each lane leaves once its step falls
     below :data:`CONVERGED` (or it sits on an exact root); SIMD packets stop when
-    their last lane converges (BrainSmall camera hits: median 3 steps, p99 5)."""
+    their last lane converges."""
     n = dr.zeros(dr.uint32_array_t(type(x)), dr.width(x)) if dr.is_jit_v(x) else 0
     going = x == x                        # every lane (x is finite: clipped above)
     while dr.hint(going, max_iterations=iterations, label="marmitt_refine"):

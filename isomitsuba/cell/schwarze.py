@@ -8,9 +8,9 @@ is the hit.
 ``eps`` is the study's threshold: a leading coefficient with ``|a| <= eps * scale``
 (``scale`` = the largest coefficient magnitude) is taken as zero and the cubic solved as
 a quadratic (or linear) equation, and a discriminant within ``eps`` of zero as a double
-root (relative to the discriminant's terms). Chosen too small, normalising by a tiny ``a`` amplifies rounding (the solve is
-"unstable" near degenerate cubics); too large, a genuinely cubic cell is solved as a
-quadratic. The method is exact in exact arithmetic but not numerically, so ``exact`` is
+root (relative to the discriminant's terms). Chosen too small, normalising by a tiny
+``a`` amplifies rounding (the solve is "unstable" near degenerate cubics); too large, a
+genuinely cubic cell is solved as a quadratic. The method is exact in exact arithmetic but not numerically, so ``exact`` is
 False: measured failure rates are in ``docs/robustness.md``.
 """
 
@@ -25,7 +25,7 @@ class Schwarze(Method):
     """Closed-form roots of the cell's cubic; the first in the interval is the hit."""
 
     name = "schwarze"
-    parameters = {"eps": 1e-5}   # the best of 1e-9 .. 1e-1 on BrainSmall camera rays
+    parameters = {"eps": 1e-5}   # chosen in docs/results-methods.md (eps sweep)
     exact = False
     # Its roots move by ~1e-2 cells under rounding, so a ray spawned just off the
     # surface can find a spurious root right at its origin (docs/robustness.md)

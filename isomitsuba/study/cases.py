@@ -123,7 +123,8 @@ def field64(c, iso, p):
 
 
 def cubic64(c, o, d):
-    """Float64 coefficients (c0, c1, c2, c3) (lowest first) of f(o + s d) per row."""
+    """Float64 coefficients (a, b, c, d) of f(o + s d) = ((a s + b) s + c) s + d per row,
+    (N, 4), highest degree first as in :mod:`isomitsuba.cell.cubic`."""
     out = np.zeros((len(c), 4))
     for q, bits in enumerate(CORNER_OFFSETS):
         p = np.zeros((len(c), 4))
@@ -133,12 +134,13 @@ def cubic64(c, o, d):
             a1 = d[:, axis] if bit else -d[:, axis]
             p = np.stack([p[:, 0] * a0, p[:, 1] * a0 + p[:, 0] * a1,
                           p[:, 2] * a0 + p[:, 1] * a1, p[:, 3] * a0 + p[:, 2] * a1], axis=1)
-        out += c[:, q:q + 1] * p
-    return out
+        out += c[:, q:q + 1] * p          # p is lowest degree first
+    return out[:, ::-1]
 
 
 def horner(k, s):
-    return ((k[:, 3] * s + k[:, 2]) * s + k[:, 1]) * s + k[:, 0]
+    """Value at ``s`` of the cubics ``k`` (N, 4), highest degree first."""
+    return ((k[:, 0] * s + k[:, 1]) * s + k[:, 2]) * s + k[:, 3]
 
 
 def cell_reference(cases: CellCases, shift=0.0) -> np.ndarray:
@@ -255,7 +257,7 @@ def cells_tangent(rng, n):
     c, (o, d) = f32(rng.normal(size=(4 * n, 8))), _rays(rng, 4 * n)
     t0, t1 = chord(o, d)
     k = cubic64(c, o, d)
-    qa, qb, qc = 3 * k[:, 3], 2 * k[:, 2], k[:, 1]
+    qa, qb, qc = 3 * k[:, 0], 2 * k[:, 1], k[:, 2]
     disc = qb * qb - 4 * qa * qc
     sq = np.sqrt(np.maximum(disc, 0))
     with np.errstate(divide="ignore", invalid="ignore"):

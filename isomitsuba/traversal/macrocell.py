@@ -148,7 +148,7 @@ class BrickDistance:
                 dr.select(occupied, mi.Vector3i(1), hi - lo))
 
 
-DEFAULT_BRICK = 2      # the fastest on BrainSmall in scripts/bench_core.py
+DEFAULT_BRICK = 2      # chosen by scripts/bench_core.py (docs/results-core.md)
 
 
 class Macrocell(CellTraversal):
