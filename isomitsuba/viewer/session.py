@@ -53,7 +53,7 @@ class ViewerError(ValueError):
 class Frame:
     """An encoded image for the page, with what it took."""
     data: bytes
-    mime: str                 # image/png (final, lossless) or image/jpeg (while moving)
+    mime: str                 # image/png (the last pass, lossless), else image/jpeg
     width: int
     height: int
     spp: int                  # samples per pixel accumulated in it
@@ -94,7 +94,8 @@ class Session:
         self.max_spp = int(max_spp)
         self.seq = 0                         # interactions applied so far
         self.camera = None
-        self.follow = False                  # lights follow the camera
+        self.follow = document.lights_follow  # lights follow the camera
+        self._moving = False                 # a camera gesture is under way
         self.scene = None
         self._load()
 
@@ -368,7 +369,12 @@ class Session:
     @property
     def idle(self) -> bool:
         """Nothing left to render until the next request."""
-        return not getattr(self, "_moving", False) and self._spp >= self.max_spp
+        return not self._moving and self._spp >= self.max_spp
+
+    @property
+    def refining(self) -> bool:
+        """The next pass adds a sample to a still view that already has one."""
+        return not self._moving and 1 <= self._spp < self.max_spp
 
     def _scaled(self, scale: float) -> tuple[int, int]:
         return tuple(max(16, int(round(v * scale))) for v in self.full_size)
@@ -382,7 +388,7 @@ class Session:
 
     def render_pass(self) -> Frame:
         """Render the next pass (see module doc) and encode it for the page."""
-        moving = getattr(self, "_moving", False)
+        moving = self._moving
         if moving:
             w, h = self._scaled(self._drag_scale)
             seed = 0
@@ -406,7 +412,9 @@ class Session:
         else:
             self._sum = image if self._sum is None else self._sum + image
             self._spp += 1
-            mean, spp, mime = self.mean(), self._spp, "image/png"
+            # JPEG while refining (under a millisecond to encode), PNG for the last pass
+            mean, spp = self.mean(), self._spp
+            mime = "image/png" if spp >= self.max_spp else "image/jpeg"
         data = _encode(_srgb8(mean), mime)
         return Frame(data, mime, w, h, spp, 1000 * seconds, w * h / seconds, self.seq)
 
