@@ -26,7 +26,7 @@ _VARIANT_MODULES = (
     "isomitsuba.integrators.path",
     "isomitsuba.integrators.aov",
     "isomitsuba.samplers.subpixel",
-    "isomitsuba.hitreuse",
+    "isomitsuba.integrators.hitreuse",
     "isomitsuba.integrators.multisample",
 )
 

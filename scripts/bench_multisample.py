@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 import isomitsuba
-import isomitsuba.hitreuse  # noqa: F401  (registry ids)
+import isomitsuba.integrators.hitreuse  # noqa: F401  (registry ids)
 from isomitsuba.study import report
 from isomitsuba.study.report import jit_summary, machine_info, replace_section, table, to_srgb8
 from isomitsuba.study.scenes import project
@@ -145,8 +145,8 @@ def reference(mi, scene, spp):
 # ------------------------------------------------------------------ scenes
 def object_ids(mi, scene, n):
     """Registry ids of all objects and of the small / tiny ones (scene order)."""
-    from isomitsuba.hitreuse import registry_id
-    from isomitsuba.objectscene import object_kinds
+    from isomitsuba.integrators.hitreuse import registry_id
+    from isomitsuba.study.objectscene import object_kinds
     kinds = dict(zip((f"object_{i:02d}" for i in range(n)), object_kinds(n)))
     ids, small = set(), set()
     for s in scene.shapes():
@@ -271,7 +271,7 @@ def main(argv=None) -> int:
     import drjit as dr
     import mitsuba as mi
 
-    from isomitsuba.objectscene import object_scene
+    from isomitsuba.study.objectscene import object_scene
 
     machine = machine_info(mi, dr)
     print(f"# {machine}")
@@ -286,7 +286,7 @@ def main(argv=None) -> int:
         all_ids, small_ids = object_ids(mi, scene, n)
         errs = errors(mi, scene, ref, ref_seen, small_ids, all_ids, args.spp, configs)
         # Where the small objects that hit-reuse loses are (for the crops)
-        lost = {int(isomitsuba.hitreuse.registry_id(sh)[0]): sh for sh in scene.shapes()}
+        lost = {int(isomitsuba.integrators.hitreuse.registry_id(sh)[0]): sh for sh in scene.shapes()}
         lost_ids = (ref_seen & small_ids) - errs["hitreuse"]["seen"]
         centres = [project(mi, scene.sensors()[0], np.array(lost[i].bbox().center()))
                    for i in sorted(lost_ids)]

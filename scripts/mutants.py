@@ -318,7 +318,7 @@ MUTANTS = [
       "around = hitreuse.neighbourhood(width, height, pixel, self.radius) if surfaces else []",
       "around = hitreuse.neighbourhood(width, height, pixel, 0) if surfaces else []",
       "tests/test_multisample.py -k test09", "iso-surface hit reuse looks at the own pixel only"),
-    m("hitreuse-barycentric", "isomitsuba/hitreuse.py",
+    m("hitreuse-barycentric", INTEG + "hitreuse.py",
       "(b1 + b2 <= 1 + e)", "(b1 + b2 <= 2 + e)",
       "tests/test_regressions.py -k test10", "the triangle test accepts the mirrored triangle"),
     # ------------------------------------------------------------ samplers
@@ -391,7 +391,7 @@ MUTANTS = [
       "self.distance *= float(np.exp(ZOOM_RATE * np.clip(amount, -1000, 1000)))",
       "self.distance *= float(np.exp(-ZOOM_RATE * np.clip(amount, -1000, 1000)))",
       "tests/test_viewer.py -k test01", "the viewer's wheel zooms the wrong way"),
-    m("uv-sphere-pole", "isomitsuba/objectscene.py",
+    m("uv-sphere-pole", "isomitsuba/study/objectscene.py",
       "return radius * np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),",
       "return radius * np.stack([np.cos(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),",
       "tests/test_support.py", "the object scenes' sphere mesh is not a sphere"),

@@ -11,7 +11,7 @@
      - ``single``: one ray through each pixel centre; ``supersample``: every sub-pixel
        ray through the scene (Embree's BVH and the iso-surface traversal);
        ``hitreuse``: the study's scheme, sub-pixel rays intersected only with the
-       candidates stored by the primary rays (``isomitsuba/hitreuse.py``): a sub-ray
+       candidates stored by the primary rays (``integrators/hitreuse.py``): a sub-ray
        that misses them all sees the background; ``fallback``: ``hitreuse``, and a
        sub-ray that misses every candidate traverses the scene. (Default: ``hitreuse``)
    * - radius
@@ -57,7 +57,7 @@ import time
 import drjit as dr
 import mitsuba as mi
 
-from .. import hitreuse
+from . import hitreuse
 from ..errors import ParameterError, check_choice
 from ..samplers.subpixel import SubpixelSampler
 from . import bridge
