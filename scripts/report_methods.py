@@ -53,7 +53,10 @@ from pathlib import Path
 
 import numpy as np
 
+from isomitsuba.cell import METHODS
+from isomitsuba.normals import NORMALS
 from isomitsuba.study import scenes as sc
+from isomitsuba.traversal import TRAVERSALS
 from isomitsuba.study.fields import ML_ALPHA, ML_FM, ml_gradient, ml_to_world, ml_volume
 from isomitsuba.study.report import (lane_utilisation, machine_info, pareto, print_times,
                                      render_ms, run_timed_child, table, to_srgb8)
@@ -162,11 +165,12 @@ def make_configs(labels=None) -> list:
             found[key] = cfg
         found[key].groups.add(group)
 
-    for m in ("marmitt", "midpoint", "linear", "neubauer", "schwarze"):
-        for n in ("exact", "grid", "smooth"):
+    for m in METHODS:
+        for n in NORMALS:
             add("methods_normals", method=m, normals=n)
-    for t in ("macrocell", "dda", "octree", "nested"):
-        add("traversal", traversal=t)
+    for t in TRAVERSALS:
+        if t != "march":                      # march: its step sizes, below
+            add("traversal", traversal=t)
     for step in MARCH_STEPS:
         add("traversal", traversal="march", step=step) if step != 0.5 else \
             add("traversal", traversal="march")
@@ -614,9 +618,8 @@ def fig_schwarze(results: dict, folder: Path, stride: int) -> str | None:
     return path.name
 
 
-TRAVERSAL_ROWS = [("macrocell", dict(traversal="macrocell")), ("dda", dict(traversal="dda")),
-                  ("octree", dict(traversal="octree")), ("nested", dict(traversal="nested")),
-                  ("march", dict(traversal="march")),
+# Every traversal of the registry at its defaults, then the study's march variants
+TRAVERSAL_ROWS = [(t, dict(traversal=t)) for t in TRAVERSALS] + [
                   ("march midpoint", dict(traversal="march", method="midpoint")),
                   ("march linear", dict(traversal="march", method="linear")),
                   ("march step 0.25", dict(traversal="march", step=0.25)),

@@ -6,7 +6,7 @@ One command::
     .venv/bin/python scripts/robustness_report.py [--cases 20000] [--views 100] [--res 48]
 
 measures, for every method in :data:`isomitsuba.cell.METHODS` (and every traversal in
-:data:`isomitsuba.shape.TRAVERSALS`), how often the float32 renderer disagrees with the
+:data:`isomitsuba.traversal.TRAVERSALS`), how often the float32 renderer disagrees with the
 float64 reference (:mod:`isomitsuba.reference`) on families of hard cases, and writes the
 tables into ``docs/robustness.md`` between the markers ``<!-- robustness-report:begin -->``
 and ``<!-- robustness-report:end -->`` (the prose around them is kept). ``--print``
@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from isomitsuba.reference import first_hit
+from isomitsuba.traversal import TRAVERSALS
 from isomitsuba.study.cases import (
     CELL_FAMILIES, brick_seam_rays, direction_scale_cases, f32, face_crack_cases,
     family_seed, far_origin_cases, far_origin_errors, inside_origin_cases, make_iso,
@@ -227,7 +228,6 @@ def main(argv=None):
 
     import isomitsuba
     isomitsuba.set_variant("llvm_ad_rgb")
-    from isomitsuba import shape
     from isomitsuba.cell import METHODS
 
     start = time.time()
@@ -240,7 +240,7 @@ def main(argv=None):
              "", "### Single cells (`intersect_cells`, float32, vs the float64 reference)",
              "", *cell_tables(args.cases, methods, log),
              "### Whole rays (`IsoSurface`, float32, vs the float64 reference)", "",
-             *grid_tables(args, methods, list(shape.TRAVERSALS), log), END]
+             *grid_tables(args, methods, list(TRAVERSALS), log), END]
     text = "\n".join(lines)
     if args.print:
         print(text)
