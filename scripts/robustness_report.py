@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
-import re
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from isomitsuba.reference import first_hit
+from isomitsuba.study.report import replace_section
 from isomitsuba.traversal import TRAVERSALS
 from isomitsuba.study.cases import (
     CELL_FAMILIES, brick_seam_rays, direction_scale_cases, f32, face_crack_cases,
@@ -245,12 +245,7 @@ def main(argv=None):
     if args.print:
         print(text)
         return
-    doc = DOC.read_text() if DOC.exists() else f"# Robustness\n\n{BEGIN}\n{END}\n"
-    if BEGIN not in doc:
-        doc += f"\n{BEGIN}\n{END}\n"
-    doc = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda _: text, doc,
-                 flags=re.S)
-    DOC.write_text(doc)
+    replace_section(DOC, "robustness-report", "\n".join(lines[1:-1]), title="Robustness")
     log(f"wrote {DOC.relative_to(REPO)}")
 
 
