@@ -111,10 +111,11 @@ def ray_test(scene, ray, surfaces, active=True):
 def spawn_offset(si, surfaces):
     """How far rays spawned from ``si`` start off the surface (world units, along the
     normal): Mitsuba's ``(1 + max|p|) * RayEpsilon`` on native shapes; on iso-surfaces
-    twice the hit's error bound (:meth:`IsoSurface.hit_error`; it is first order, and
-    ``midpoint`` hits exceed it by up to 12 %), at least the method's ``spawn_floor``.
-    Mitsuba's offset would be 0.09 cells for a grid at world scale 1e-3, so shadow
-    rays would skip thinner occluders. Compute it once per vertex and pass it to
+    twice the hit's error bound (:meth:`IsoSurface.hit_error`; it is first order, so
+    the factor 2 covers hits that exceed it: ``docs/robustness.md`` measures by how
+    much), at least the method's ``spawn_floor``. Mitsuba's offset scales with the
+    world coordinates, not with the cells (``docs/robustness.md``: shadow rays would
+    skip thin occluders of small grids). Compute it once per vertex and pass it to
     :func:`spawn_ray` / :func:`spawn_ray_to` (it costs the cell's 8 corner gathers)."""
     mag = (1 + dr.max(dr.abs(si.p))) * RAY_EPSILON
     if not dr.is_jit_v(mi.Float):
