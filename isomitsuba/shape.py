@@ -9,16 +9,28 @@ directly (no triangle mesh in between).
      - Description
    * - filename
      - string
-     - Volume file (``.den``, ``.vol``, ``.npy``); relative paths are resolved like any
-       Mitsuba file. Exactly one of ``filename`` and ``data`` is required.
+     - Volume file in any format of ``docs/volumes.md`` (``.den``, ``.npy``, NIfTI,
+       NRRD, a DICOM folder, TIFF, HDF5 ``FILE.h5:/dataset``, ``FILE.npz:array``, ...);
+       relative paths are resolved like any Mitsuba file. Exactly one of ``filename``
+       and ``data`` is required.
    * - dims, dtype, byteorder
      - string
      - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
-       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
-       ...) and ``"<"`` / ``">"``. (Default: from the file name)
+       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``,
+       ``uint16``, ``float32``, ...) and ``"<"`` / ``">"``. (Default: from the name)
    * - channel
      - integer
-     - NRRD / NIfTI files with several channels: the one to use. (Default: refused)
+     - Files with several channels (NRRD, NIfTI, TIFF, MetaImage, ...): the one to
+       use. (Default: refused)
+   * - nan
+     - float
+     - The value of NaN / +-inf samples, e.g. the background outside a resampled
+       scan's field of view. (Default: such samples are refused)
+   * - cap
+     - boolean
+     - Close surfaces that reach the grid boundary: the volume is padded by one node
+       of its minimum on every side (one grid step further out), for every method and
+       traversal; the valid iso-values stay the same. (Default: false)
    * - data
      - tensor
      - Samples in tensor order (Z, Y, X), e.g. ``mi.TensorXf(array)`` in a Python dict.
@@ -27,8 +39,9 @@ directly (no triangle mesh in between).
      - Iso-value; must lie strictly inside the data range. (Default: middle of the range)
    * - spacing
      - float or vector
-     - Node spacing along (X, Y, Z) in object units, for anisotropic voxels; overrides
-       the file's. (Default: from the file, else 1)
+     - Node spacing along (X, Y, Z) in object units, for anisotropic voxels (one
+       number, a vector, or a string ``"1,1,2"``); overrides the file's. (Default: from
+       the file, else 1)
    * - method
      - string
      - Intersection method: ``marmitt`` (exact: split at the cubic's extrema, refine),

@@ -183,3 +183,30 @@ def test07_cli_render_volume_and_its_saved_scene(tmp_path, mi):
     assert proc.returncode == 2 and "-D sets parameters of an XML scene" in proc.stderr
     proc = cli("render", path, "-o", b, "--iso", 9)
     assert proc.returncode == 2 and "iso-value 9.0 must lie strictly within" in proc.stderr
+
+
+def test08_cap_and_nan_through_the_scene_and_its_xml(tmp_path, mi):
+    """Reader options travel into the shape and its XML: a ball cut open by the grid
+    boundary, NaN outside; with cap the saved scene still renders bit for bit, and
+    the cut shows a closed, flat face."""
+    from isomitsuba.scenexml import to_xml
+    z, y, x = np.mgrid[-1:1:24j, -1:1:24j, -1:0.3:16j]
+    field = (0.9 - np.sqrt(x ** 2 + y ** 2 + z ** 2)).astype(np.float32)
+    field[0, 0, :3] = np.nan
+    path = tmp_path / "cut.npy"
+    np.save(path, field)
+    images = {}
+    for cap in (False, True):
+        scene = volume_scene(path, iso=0.0, size=48, spp=1, view="right", nan=-1.0,
+                             cap=cap)
+        assert scene["volume"]["cap"] is cap and scene["volume"]["nan"] == -1.0
+        xml = tmp_path / f"cap{cap}.xml"
+        xml.write_text(to_xml(scene))
+        a = np.array(mi.render(mi.load_dict(scene)))
+        np.testing.assert_array_equal(a, np.array(mi.render(mi.load_file(str(xml)))))
+        images[cap] = a
+    assert not np.array_equal(images[False], images[True])
+    # Looking at the cut from +x: open, the curved far inside wall is seen (its shading
+    # varies); capped, a flat face under directional lights: nearly uniform pixels
+    centre = (slice(18, 30), slice(18, 30))
+    assert images[True][centre].std() < images[False][centre].std()
