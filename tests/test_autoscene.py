@@ -22,19 +22,6 @@ def ball(n=24, centre=(0.0, 0.0, 0.0), radius=0.5):
     return np.sqrt((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2).astype(np.float32)
 
 
-@pytest.fixture(scope="module")
-def mi():
-    from isomitsuba.preflight import check_llvm
-    try:
-        check_llvm()
-    except RuntimeError as e:
-        pytest.skip(str(e))
-    import isomitsuba
-    isomitsuba.set_variant("llvm_ad_rgb")
-    import mitsuba
-    return mitsuba
-
-
 def test01_surface_bounds_hold_the_surface():
     """Box around the occupied bricks: holds the surface, at most a brick (2 cells)
     larger than it on each side; placed by the volume's geometry."""

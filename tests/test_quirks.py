@@ -176,14 +176,8 @@ def test12_capped_geometry():
 
 
 @pytest.fixture(scope="module")
-def shape_mod():
-    from isomitsuba.preflight import check_llvm
-    try:
-        check_llvm()
-    except RuntimeError as e:
-        pytest.skip(str(e))
-    import isomitsuba
-    isomitsuba.set_variant("llvm_ad_rgb")
+def shape_mod(variant):
+    """isomitsuba.shape, with the test variant set (tests/conftest.py)."""
     from isomitsuba import shape
     return shape
 

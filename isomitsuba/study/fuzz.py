@@ -21,6 +21,7 @@ Needs ``hypothesis`` (the ``dev`` extra).
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import re
@@ -172,6 +173,14 @@ def _companion(files: dict):
     return setup
 
 
+def _optional(module: str):
+    """The module, or None where its library is not installed."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        return None
+
+
 def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
     """Targets of the readers of issue 14 (.npz, HDF5, TIFF, MetaImage, nibabel's MGH /
     Analyze), each only where its library is installed."""
@@ -182,19 +191,13 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
         t[name] = Target(name, _bytes_of(lambda p: save(p, v=data.astype("<i2")), ".npz",
                                          workdir), 160, "f.npz",
                          compressed=kind == "compressed")
-    try:
-        import h5py
-    except ImportError:
-        h5py = None
+    h5py = _optional("h5py")
     if h5py is not None:
         def write_h5(p):
             with h5py.File(p, "w") as f:
                 f.create_dataset("v", data=data.astype("<i2")).attrs["spacing"] = (1, 2, 3)
         t["hdf5"] = Target("hdf5", _bytes_of(write_h5, ".h5", workdir), 2048, "f.h5")
-    try:
-        import tifffile
-    except ImportError:
-        tifffile = None
+    tifffile = _optional("tifffile")
     if tifffile is not None:
         t["tiff"] = Target("tiff", _bytes_of(
             lambda p: tifffile.imwrite(p, data, photometric="minisblack"), ".tif",
@@ -204,10 +207,7 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
                                        resolution=(2.0, 4.0),
                                        metadata={"spacing": 2.5, "axes": "ZYX"}),
             ".tif", workdir), 512, "f.tif")
-    try:
-        import SimpleITK as sitk
-    except ImportError:
-        sitk = None
+    sitk = _optional("SimpleITK")
     if sitk is not None:
         img = sitk.GetImageFromArray(data.astype(np.int16))
         img.SetSpacing((0.5, 0.6, 2.0))
@@ -218,10 +218,7 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
         raw = (workdir / "seed.raw").read_bytes()
         t["metaimage-mhd"] = Target("metaimage-mhd", header, len(header), "seed.mhd",
                                     setup=_companion({"seed.raw": raw}))
-    try:
-        import nibabel as nib
-    except ImportError:
-        nib = None
+    nib = _optional("nibabel")
     if nib is not None:
         affine = np.array([[0, -0.8, 0, 10], [1.2, 0, 0, -5], [0, 0, 2, 3], [0, 0, 0, 1.0]])
         mgh = nib.MGHImage(data.transpose(2, 1, 0).astype(np.float32), affine)
