@@ -184,3 +184,40 @@ def test08_metaimage_hostile_headers(tmp_path):
         path.write_bytes(header.encode() + data)
         with pytest.raises(IsoError, match=message):
             read_volume(path)
+
+
+def test09_headers_claiming_more_than_the_file_holds(tmp_path):
+    """Found by scripts/fuzz_readers.py: an ImageJ TIFF (the fuzz seed, two bytes of its
+    first IFD changed: ImageLength 16777220) of 804 bytes made tifffile allocate 427 MB
+    and run > 10 s; an MGH whose
+    width says 16777221 in a 544-byte file (nibabel allocated the 805 MB claim). Both
+    refused before the library allocates, with what was claimed and what is there."""
+    import tracemalloc
+    tifffile = pytest.importorskip("tifffile")
+    nib = pytest.importorskip("nibabel")
+    pytest.importorskip("hypothesis")
+    from isomitsuba.study.fuzz import build_targets
+    seed = bytearray(build_targets(tmp_path / "seeds")["tiff-imagej"].seed)
+    if seed[33:35] != b"\x00\x02":
+        pytest.skip("this tifffile version lays the seed out differently")
+    seed[33:35] = b"\x01\x00"                 # the fuzz's mutant: ImageLength 16777220
+    path = tmp_path / "ij.tif"
+    path.write_bytes(bytes(seed))
+    mgh = tmp_path / "a.mgh"
+    nib.save(nib.MGHImage(ramp().transpose(2, 1, 0).astype(np.float32), np.eye(4)),
+             str(mgh))
+    header = bytearray(mgh.read_bytes())
+    header[4:8] = (16777221).to_bytes(4, "big")      # width (was 6)
+    mgh.write_bytes(bytes(header))
+    for bad, message in ((path, r"TIFF series .*16777220.* claims \d+ bytes of samples, "
+                                r"more than the \d+ bytes of its data can hold"),
+                         (mgh, r"image of shape \(16777221, 5, 4\) claims 1342177680 "
+                               r"bytes of samples, more than the \d+ bytes")):
+        tracemalloc.start()
+        try:
+            with pytest.raises(VolumeFormatError, match=message):
+                read_volume(bad)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 8 << 20, (bad, peak)

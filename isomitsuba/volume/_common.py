@@ -183,6 +183,22 @@ def drop_size1(path, shape, what: str, spatial: int = 3) -> tuple[int, ...]:
     return tuple(kept)
 
 
+# The most a compressed stream can expand: deflate's bound (1032:1); other codecs of
+# the library-read formats (TIFF's LZW, ...) are held to 4096:1
+DEFLATE_RATIO = 1032
+CODEC_RATIO = 4096
+
+
+def check_claim(path, *, claimed: int, stored: int, ratio: int = 1, what: str) -> None:
+    """Refuse a header that claims more sample bytes than ``stored`` bytes can hold
+    (``ratio`` > 1 for compressed data): checked before a library allocates them."""
+    if claimed > stored * ratio:
+        how = "" if ratio == 1 else f" {ratio} times (the most its compression expands)"
+        raise VolumeFormatError(
+            f"{path}: {what} claims {claimed} bytes of samples, more than the {stored} "
+            f"bytes of its data{how} can hold (truncated, or a header that lies)")
+
+
 def library_error(path, what: str, error: Exception) -> VolumeFormatError:
     """A library's refusal of a file, as one :class:`VolumeFormatError` naming it."""
     return VolumeFormatError(f"{path}: unreadable {what}: {type(error).__name__}: {error}")

@@ -13,12 +13,13 @@ before the data are read (nibabel reads and scales them, ``img.dataobj``).
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import (channel_index, check_samples, library_error, make_volume,
-                      no_channels, require)
+from ._common import (DEFLATE_RATIO, channel_index, check_claim, check_samples,
+                      library_error, make_volume, no_channels, require)
 from .volume import Volume
 
 EXTENSIONS = (".mgh", ".mgz", ".mnc", ".hdr", ".img", ".par", ".rec")
@@ -39,6 +40,19 @@ def read_nibabel(path: str | os.PathLike, *, channel: int | None = None,
         raise VolumeDataError(f"{path}: expected a 3-D volume, found {len(shape)}-D with "
                               f"shape {shape}")
     check_samples(path, shape, "image", axes="i, j, k, ...")
+    # ---------------- The data file must hold what the header claims (nibabel would
+    # allocate the claim first): plain files byte for byte, compressed ones (.mgz,
+    # MINC's zlib) up to deflate's bound
+    try:
+        data_file = Path(img.file_map["image"].filename)
+        itemsize = np.dtype(img.get_data_dtype()).itemsize
+    except Exception as e:  # noqa: BLE001
+        raise library_error(path, "image (nibabel)", e) from e
+    if data_file.is_file():
+        packed = data_file.suffix.lower() in (".gz", ".mgz", ".mnc", ".bz2")
+        check_claim(path, claimed=int(np.prod(shape, dtype=object)) * itemsize,
+                    stored=data_file.stat().st_size,
+                    ratio=DEFLATE_RATIO if packed else 1, what=f"image of shape {shape}")
     extra = [a for a in range(3, len(shape)) if shape[a] > 1]
     if len(extra) > 1:
         raise VolumeDataError(f"{path}: volume of shape {shape} has {len(extra)} "

@@ -17,7 +17,8 @@ import re
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import channel_index, check_samples, library_error, make_volume, no_channels, require
+from ._common import (CODEC_RATIO, channel_index, check_claim, check_samples, library_error,
+                      make_volume, no_channels, require)
 from .volume import Volume
 
 MAGICS = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")
@@ -82,6 +83,15 @@ def _read(tifffile, path, channel, nan) -> Volume:
             raise VolumeFormatError(f"{path}: unsupported TIFF sample type {dtype}: "
                                     f"expected integer or float")
         check_samples(path, shape, "TIFF", axes=axes)
+        # The pages must hold what the series claims (ImageJ's description can claim
+        # any number of images): byte for byte uncompressed, else a codec's bound
+        try:
+            plain = int(series.keyframe.compression) == 1
+        except Exception as e:  # noqa: BLE001
+            raise library_error(path, "TIFF metadata", e) from e
+        check_claim(path, claimed=int(np.prod(shape, dtype=object)) * dtype.itemsize,
+                    stored=os.path.getsize(path), ratio=1 if plain else CODEC_RATIO,
+                    what=f"TIFF series {axes} {shape}")
         # ---------------- Axes: drop size 1, pick the channel, keep three
         index, kept = [], []
         for n, a in zip(shape, axes):
