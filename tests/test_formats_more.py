@@ -45,10 +45,13 @@ def test03_hdf5_dataset_path_and_spacing(tmp_path):
     with h5py.File(path, "w") as f:
         f.create_dataset("g/vol", data=ramp()).attrs["element_size_um"] = (3.0, 2.0, 1.0)
         f.create_dataset("g/other", data=ramp())
+        f.create_dataset("zipped", data=np.zeros((40, 50, 60), np.uint16), chunks=True,
+                         compression="gzip")
     v = read_volume(f"{path}:/g/vol")
     assert v.spacing == (1.0, 2.0, 3.0)           # element_size_um is (Z, Y, X)
     np.testing.assert_array_equal(v.data, ramp())
-    with pytest.raises(VolumeFormatError, match=r"holds 2 datasets .*/g/other, /g/vol.*"
+    assert read_volume(f"{path}:/zipped").shape_xyz == (60, 50, 40)    # 240 kB in ~1 kB
+    with pytest.raises(VolumeFormatError, match=r"holds 3 datasets .*/g/other, /g/vol.*"
                                                 r"FILE\.h5:/PATH"):
         read_volume(path)
     with pytest.raises(VolumeFormatError, match=r"no such HDF5 dataset"):
@@ -221,3 +224,27 @@ def test09_headers_claiming_more_than_the_file_holds(tmp_path):
         finally:
             tracemalloc.stop()
         assert peak < 8 << 20, (bad, peak)
+
+
+def test10_npz_and_hdf5_claims_bounded(tmp_path):
+    """A stored .npz member whose header claims 10^8 samples in a few hundred bytes,
+    and an HDF5 dataset of 2^26 samples never written (all fill value): refused
+    before numpy / h5py allocate."""
+    import zipfile
+    header = np.lib.format.header_data_from_array_1_0(np.zeros((4, 5, 6), "<f8"))
+    header["shape"] = (500, 500, 400)
+    import io
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, header)
+    with zipfile.ZipFile(tmp_path / "lie.npz", "w", zipfile.ZIP_STORED) as z:
+        z.writestr("v.npy", buf.getvalue() + bytes(960))
+    with pytest.raises(VolumeFormatError, match=r"\.npz member of shape \(500, 500, 400\) "
+                                                r"float64 claims 800000000 bytes"):
+        read_volume(tmp_path / "lie.npz")
+    h5py = pytest.importorskip("h5py")
+    with h5py.File(tmp_path / "empty.h5", "w") as f:
+        f.create_dataset("v", shape=(256, 512, 512), dtype="f4")
+    with pytest.raises(VolumeFormatError, match=r"HDF5 dataset of shape \(256, 512, 512\) "
+                                                r"float32 claims 268435456 bytes of samples, "
+                                                r"more than the 0 bytes"):
+        read_volume(tmp_path / "empty.h5")

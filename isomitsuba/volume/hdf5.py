@@ -5,7 +5,9 @@ Without ``:/path`` the file must hold exactly one dataset of three or more dimen
 taken as (Z, Y, X) (as ``.npy``; size-1 axes beyond three dropped). Geometry: the
 dataset's ``element_size_um`` attribute (ilastik / Fiji, in (Z, Y, X) order,
 micrometres) or a ``spacing`` attribute in (X, Y, Z) order gives the spacing; the
-shape and type are checked before any data are read.
+shape and type are checked before any data are read, and the dataset's stored bytes
+must be able to hold its shape (byte for byte, or 4096:1 through a compression filter):
+a dataset never written (all fill value) is refused rather than allocated.
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ import os
 import numpy as np
 
 from ..errors import VolumeFormatError
-from ._common import check_samples, drop_size1, library_error, make_volume, require
+from ._common import (CODEC_RATIO, check_claim, check_samples, drop_size1, library_error,
+                      make_volume, require)
 from .volume import Volume
 
 MAGIC = b"\x89HDF\r\n\x1a\n"
@@ -69,6 +72,12 @@ def read_hdf5(path: str | os.PathLike, *, member: str | None = None, nan=None) -
                                         f"expected bool, integer or float")
             spatial = drop_size1(where, ds.shape, "HDF5 dataset in (Z, Y, X) order")
             check_samples(where, spatial[::-1], "HDF5")
+            # h5py allocates the whole array: the stored bytes must be able to hold it
+            # (a dataset never written reads as its fill value from a tiny file)
+            check_claim(where, claimed=int(np.prod(ds.shape, dtype=object))
+                        * ds.dtype.itemsize, stored=int(ds.id.get_storage_size()),
+                        ratio=1 if ds.compression is None else CODEC_RATIO,
+                        what=f"HDF5 dataset of shape {ds.shape} {ds.dtype}")
             spacing = _spacing(where, ds)
             data = np.asarray(ds[()]).reshape(spatial)
         except VolumeFormatError:

@@ -2,8 +2,9 @@
 
 Without ``:name`` the archive must hold exactly one array (else the error lists them).
 Each member is a ``.npy`` file: its header is checked as :mod:`.npy` checks one
-(numeric dtype, at most ``MAX_SAMPLES`` samples, size-1 axes beyond three dropped)
-before its data are decompressed, so a zip bomb costs at most what the header claims.
+(numeric dtype, at most ``MAX_SAMPLES`` samples, size-1 axes beyond three dropped), and
+the member's stored size must be able to hold what the header claims (byte for byte,
+or deflate's bound of 1032:1 for compressed members) before its data are decompressed.
 Tensor order (Z, Y, X); no geometry (``spacing`` / ``origin`` options, else 1 and 0).
 Pickles are never loaded.
 """
@@ -16,7 +17,7 @@ import zipfile
 import numpy as np
 
 from ..errors import VolumeFormatError
-from ._common import library_error, make_volume
+from ._common import DEFLATE_RATIO, check_claim, library_error, make_volume
 from .npy import _MAX_HEADER, _read_header, check_header
 from .volume import Volume
 
@@ -40,10 +41,17 @@ def read_npz(path: str | os.PathLike, *, member: str | None = None, nan=None) ->
                 f"{path}: no array {member!r} in the .npz archive; it holds: "
                 f"{', '.join(sorted(names)) or 'none'}")
         where = f"{path}:{member}"
+        info = archive.getinfo(names[member])
         try:
-            with archive.open(names[member]) as f:
-                shape, dtype, _ = _read_header(where, f)
+            with archive.open(info) as f:
+                shape, dtype, offset = _read_header(where, f)
                 spatial = check_header(where, shape, dtype)
+                # numpy allocates the whole array before reading: the member must be
+                # able to hold it (stored: byte for byte; deflated: deflate's bound)
+                check_claim(where, claimed=int(np.prod(shape, dtype=object))
+                            * dtype.itemsize, stored=info.compress_size,
+                            ratio=1 if info.compress_type == zipfile.ZIP_STORED
+                            else DEFLATE_RATIO, what=f".npz member of shape {shape} {dtype}")
                 f.seek(0)
                 data = np.lib.format.read_array(f, allow_pickle=False,
                                                 max_header_size=_MAX_HEADER)
