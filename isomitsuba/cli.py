@@ -182,7 +182,7 @@ def _write(bitmap, out_exr: Path, out_png: Path):
 
 
 # Reader options: CLI flag name = read_volume / isosurface parameter name
-READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "nan", "cap")
+READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "origin", "nan", "cap")
 # Options of `render VOLUME` that an XML scene sets itself
 VOLUME_FLAGS = ("iso", "view", "size", "save_scene", "integrator", "method", "normals",
                 "traversal") + READER_FLAGS
@@ -416,6 +416,8 @@ def _add_reader_options(parser) -> None:
     group.add_argument("--spacing", metavar="S|X,Y,Z",
                        help="node spacing, replacing the file's (the axes keep their "
                             "directions)")
+    group.add_argument("--origin", metavar="X,Y,Z",
+                       help="position of node (0, 0, 0), replacing the file's")
     group.add_argument("--nan", type=float, metavar="VALUE",
                        help="read NaN / inf samples as VALUE (e.g. the background); "
                             "default: refused")

@@ -123,6 +123,12 @@ def test08_cli_errors_spell_cli_flags(tmp_path, capsys):
     assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--spacing",
                  "1,1,2"]) == 0
     assert "spacing     1, 1, 2" in capsys.readouterr().out
+    assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--origin",
+                 "1,-2,3"]) == 0
+    assert "origin      1, -2, 3" in capsys.readouterr().out
+    assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--origin",
+                 "5"]) == 2
+    assert "--origin must be three numbers X,Y,Z" in capsys.readouterr().err
     assert main(["info", str(raw), "--dims", "6,5", "--dtype", "int8"]) == 2
     assert "isomitsuba: error: --dims must be integers X,Y,Z" in capsys.readouterr().err
     assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--spacing",
@@ -138,6 +144,7 @@ def test09_scene_parameters_spelled_alike(tmp_path):
     v = load_volume({"filename": str(path), "dims": "6x5x4", "dtype": "int8",
                      "spacing": "1,1,2"})
     assert v.shape_xyz == (6, 5, 4) and v.spacing == (1.0, 1.0, 2.0)
+    assert load_volume({"data": np.zeros((2, 2, 2)), "origin": "1,2,3"}).origin == (1, 2, 3)
     capped = load_volume({"filename": str(path), "dims": "6,5,4", "dtype": "int8",
                           "cap": "true"})
     assert capped.shape_xyz == (8, 7, 6) and capped.origin == (-1.0, -1.0, -1.0)

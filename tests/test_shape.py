@@ -714,7 +714,7 @@ def test17_unknown_parameter(mods):
     with pytest.raises(RuntimeError, match=r'unknown parameter "isovalue".*valid parameters: '
                        r'filename, data, iso, spacing, method, normals, traversal, brick, '
                        r'depth, factors, step, to_world, eps, iterations, dims, dtype, '
-                       r'byteorder, channel, nan, cap and a nested <bsdf>'):
+                       r'byteorder, channel, origin, nan, cap and a nested <bsdf>'):
         load(mi, data=tensor, isovalue=0.5)
     from isomitsuba.errors import ParameterError
     with pytest.raises(ParameterError, match=r'unknown parameter "isovalue".*valid '

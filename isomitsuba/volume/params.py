@@ -8,6 +8,7 @@ spelled alike everywhere (XML, Python, and ``--NAME`` on the command line):
   of an ``.npz`` or one dataset of an HDF5 file; found by
   :func:`isomitsuba.data.resolve_data_file`) or ``data`` (a (Z, Y, X) tensor);
 - ``spacing``: one number or ``X,Y,Z`` (a vector, a list or a string ``"1,1,2"``);
+  ``origin``: ``X,Y,Z``, the position of node (0, 0, 0); both replace the file's;
 - ``dims`` (``"X,Y,Z"`` or ``"XxYxZ"``), ``dtype``, ``byteorder``: raw files;
 - ``channel``: multi-channel files;
 - ``nan``: the value of NaN / +-inf samples (default: refused), any format;
@@ -30,7 +31,7 @@ from .readers import read_volume
 from .volume import Volume
 
 # Options of the file readers (docs/volumes.md), passed on where the format takes them
-READER_PARAMETERS = ("dims", "dtype", "byteorder", "channel", "nan", "cap")
+READER_PARAMETERS = ("dims", "dtype", "byteorder", "channel", "origin", "nan", "cap")
 
 
 def get(props, name, default=None):
@@ -51,12 +52,13 @@ def _numbers(name: str, value, count: int, kind=float) -> tuple:
         values = [float(v) for v in re.split(separators, text.strip()) if v]
     except (TypeError, ValueError):
         values = []
-    if kind is float and len(values) == 1:
+    if kind is float and len(values) == 1 and name == "spacing":
         values *= count
     if not (len(values) == count and np.all(np.isfinite(values))
             and (kind is float or all(v == int(v) for v in values))):
         what = ("integers X,Y,Z" if kind is int and count == 3 else "an integer" if kind
-                is int else "a number or three numbers X,Y,Z" if count == 3 else "a number")
+                is int else "a number or three numbers X,Y,Z" if name == "spacing" else
+                "three numbers X,Y,Z" if count == 3 else "a number")
         raise ParameterError(f'isosurface: {name} must be {what}, got "{value}"')
     return tuple(kind(v) for v in values)
 
@@ -75,21 +77,24 @@ def load_volume(props) -> Volume:
     filename, data = get(props, "filename"), get(props, "data")
     if (filename is None) == (data is None):
         raise ParameterError('isosurface: give exactly one of "filename" and "data"')
-    spacing = get(props, "spacing")
+    spacing, origin = get(props, "spacing"), get(props, "origin")
     if spacing is not None:
         spacing = _numbers("spacing", spacing, 3)
+    if origin is not None:
+        origin = _numbers("origin", origin, 3)
     nan = get(props, "nan")
     nan = None if nan is None else _numbers("nan", nan, 1)[0]
     if filename is not None:
         dims = get(props, "dims")
         channel = get(props, "channel")
         volume = read_volume(
-            _resolve(str(filename)), spacing=spacing, nan=nan,
+            _resolve(str(filename)), spacing=spacing, origin=origin, nan=nan,
             dims=None if dims is None else _numbers("dims", dims, 3, int),
             dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
             channel=None if channel is None else _numbers("channel", channel, 1, int)[0])
     else:
-        volume = Volume(np.array(data), spacing=1.0 if spacing is None else spacing, nan=nan)
+        volume = Volume(np.array(data), spacing=1.0 if spacing is None else spacing,
+                        origin=origin, nan=nan)
     return volume.capped() if _flag("cap", get(props, "cap", False)) else volume
 
 
