@@ -58,8 +58,8 @@ DEFAULT_SPP = 4
 REFLECTANCE = (0.8, 0.72, 0.62)
 # Camera-relative light rig: (direction the light comes from in the camera's
 # (right, up, back) frame, irradiance)
-LIGHTS = {"key": ((-0.6, 0.7, 0.8), 1.7), "fill": ((0.9, -0.1, 0.5), 0.45),
-          "rim": ((0.2, 0.6, -1.0), 0.6)}
+LIGHTS = {"key": ((-0.6, 0.7, 0.8), 1.1), "fill": ((0.9, -0.1, 0.5), 0.35),
+          "rim": ((0.2, 0.6, -1.0), 0.5)}
 # Brick size of the occupied box: the shape's own (shape.OCCUPIED_BRICK)
 _OCCUPIED_BRICK = 2
 

@@ -54,6 +54,7 @@ DEFAULT_VARIANT = "llvm_ad_rgb"
 EXIT_USAGE = 2
 HIST_BINS = 16        # bins of the printed histogram
 BAR_WIDTH = 40        # characters of the longest histogram bar
+SHOW_SUGGESTIONS = 15  # suggested iso-values printed at most (label maps have more)
 
 
 class CLIError(ValueError):
@@ -380,8 +381,12 @@ def _info(args) -> int:
     print(f"  suggested iso-values (the first is what `render VOLUME` uses without --iso; "
           f"thresholds of a {OTSU_BINS}-bin histogram, moved midway between the samples "
           f"around them):")
-    for s in suggest(data):
+    suggestions = suggest(data)
+    for s in suggestions[:SHOW_SUGGESTIONS]:
         print(f"    {s.value:<10.6g} {s.how}")
+    if len(suggestions) > SHOW_SUGGESTIONS:
+        print(f"    ... and {len(suggestions) - SHOW_SUGGESTIONS} more midpoints between "
+              f"levels, up to {suggestions[-1].value:g}")
     print(f"  These are statistics of the values, not of the anatomy: check by rendering, "
           f"e.g. {PROG} render {path} --iso VALUE -o out.exr")
     return 0

@@ -3,8 +3,13 @@
 Two kinds of data:
 
 - **Discrete** data -- at most :data:`DISCRETE_LEVELS` distinct sample values (binary
-  masks, label maps): the suggestions are the midpoints between adjacent levels,
-  lowest first (a 0/1 mask gets 0.5; labels 0, 1, 2, 3 get 0.5, 1.5, 2.5).
+  masks, small label maps), or a **label map** with more labels (integer samples,
+  piecewise constant: at least :data:`LABEL_COHERENCE` of the face-neighbour pairs
+  not both background hold equal values; atlases such as AAL or Brodmann maps score
+  0.7-0.9, intensity images such as MRI and CT 0.1-0.3): the suggestions are the
+  midpoints between adjacent levels, lowest first (a 0/1 mask gets 0.5; labels 0, 1,
+  2, 3 get 0.5, 1.5, 2.5). The first one separates the lowest level (usually the
+  background) from everything else.
 - **Continuous** data: Otsu's threshold (two classes), three-class Otsu and the most
   prominent valleys of the smoothed histogram, each computed on an
   :data:`OTSU_BINS`-bin histogram and then moved to the midpoint between the two
@@ -26,6 +31,7 @@ import numpy as np
 OTSU_BINS = 256       # bins of the histogram the thresholds are computed on
 VALLEY_SMOOTHING = 9  # box-filter width, in bins, before looking for valleys
 DISCRETE_LEVELS = 16  # at most this many distinct values: discrete data
+LABEL_COHERENCE = 0.6  # fraction of equal neighbours (not both background): a label map
 # Samples inspected first when counting distinct values (the count is then confirmed
 # on every sample)
 _PROBE = 1 << 16
@@ -108,6 +114,29 @@ def levels(data: np.ndarray, at_most: int = DISCRETE_LEVELS) -> np.ndarray | Non
     return probe
 
 
+def coherence(data: np.ndarray) -> float:
+    """Fraction of face-neighbour pairs (along X, Y and Z) with equal values, among the
+    pairs that are not both the most common value (the background)."""
+    values, counts = np.unique(data[::max(1, data.shape[0] // 16)], return_counts=True)
+    background = values[np.argmax(counts)]
+    equal = total = 0
+    for axis in range(3):
+        a = np.moveaxis(data, axis, 0)
+        x, y = a[1:], a[:-1]
+        counted = (x != background) | (y != background)
+        equal += int(np.count_nonzero(counted & (x == y)))
+        total += int(np.count_nonzero(counted))
+    return equal / total if total else 1.0
+
+
+def label_levels(data: np.ndarray) -> np.ndarray | None:
+    """The sorted labels of a label map (integer samples, :func:`coherence` at least
+    :data:`LABEL_COHERENCE`), else None."""
+    if not np.array_equal(data, np.round(data)) or coherence(data) < LABEL_COHERENCE:
+        return None
+    return np.unique(data)
+
+
 def between_samples(data: np.ndarray, threshold: float) -> float:
     """The midpoint between the largest sample <= ``threshold`` and the smallest one
     above it: an iso-value that no sample equals, as far from both as possible."""
@@ -124,11 +153,13 @@ def suggest(data: np.ndarray) -> list[Suggestion]:
     lo, hi = float(data.min()), float(data.max())
     if lo == hi:
         return []
-    discrete = levels(data)
+    discrete, kind = levels(data), "discrete data"
+    if discrete is None:
+        discrete, kind = label_levels(data), "a label map"
     if discrete is not None:
         return [Suggestion(0.5 * (float(a) + float(b)),
                            f"midway between the levels {float(a):g} and {float(b):g} "
-                           f"(discrete data: {len(discrete)} distinct values)")
+                           f"({kind}: {len(discrete)} distinct values)")
                 for a, b in zip(discrete[:-1], discrete[1:])]
     counts, edges = np.histogram(data, bins=OTSU_BINS, range=(lo, hi))
     centres = 0.5 * (edges[:-1] + edges[1:])

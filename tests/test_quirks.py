@@ -65,6 +65,34 @@ def test05_ct_air_tissue_bone():
     assert any(100 < v < 600 for v in found), found
 
 
+def test05b_label_map_with_many_labels():
+    """40 labels in blocks (piecewise constant): midpoints between levels, background
+    first; the same values with noise (an integer intensity image) get Otsu."""
+    rng = np.random.default_rng(4)
+    blocks = rng.permutation(np.arange(216) % 40 + 1).reshape(6, 6, 6)   # every label
+    labels = np.pad(np.kron(blocks, np.ones((6, 6, 6))), ((0, 0), (0, 0), (0, 6)))
+    s = suggest(labels.astype(np.float32))
+    assert s[0].value == 0.5 and "label map: 41 distinct values" in s[0].how
+    assert [x.value for x in s] == [k + 0.5 for k in range(40)]
+    noisy = np.round(labels + rng.normal(0, 3, labels.shape)).astype(np.float32)
+    assert "Otsu" in suggest(noisy)[0].how
+
+
+TEMPLATES = Path("/usr/share/mricron/templates")
+
+
+@pytest.mark.skipif(not (TEMPLATES / "aal.nii.gz").exists(),
+                    reason="Debian's mricron-data is not installed")
+def test05c_mricron_atlas_and_template():
+    """Real files (Debian's mricron-data): the AAL atlas is a label map (first
+    suggestion 0.5, between background and the first label); the ch2 MRI template is
+    an intensity image (Otsu, between 8-bit levels)."""
+    atlas = suggest(read_volume(TEMPLATES / "aal.nii.gz").data)
+    assert atlas[0].value == 0.5 and "label map" in atlas[0].how
+    ch2 = suggest(read_volume(TEMPLATES / "ch2.nii.gz").data)
+    assert "Otsu" in ch2[0].how and ch2[0].value % 1 == 0.5
+
+
 # ------------------------------------------------------------------ nan
 def test06_nan_option_fills_and_counts(tmp_path):
     data = np.ones((4, 5, 6), np.float32)
