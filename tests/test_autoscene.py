@@ -197,3 +197,21 @@ def test08_cap_and_nan_through_the_scene_and_its_xml(tmp_path, mi):
     # varies); capped, a flat face under directional lights: nearly uniform pixels
     centre = (slice(18, 30), slice(18, 30))
     assert images[True][centre].std() < images[False][centre].std()
+
+
+def test09_isopath_and_a_volume_object(mi):
+    """integrator="isopath" under the same rig, and a Volume object (data + to_world
+    from its geometry): both render the ball where the file version does."""
+    field = -ball(20)            # higher inside: the diffuse side faces out (isopath)
+    v = Volume(field, spacing=0.1, origin=(5.0, 0.0, 0.0))
+    a = np.array(mi.render(mi.load_dict(volume_scene(v, iso=-0.5, size=24, spp=4,
+                                                     integrator="isopath"))))
+    b = np.array(mi.render(mi.load_dict(volume_scene(v, iso=-0.5, size=24, spp=4))))
+    for image in (a, b):
+        lit = image.max(axis=-1) > 0.02
+        assert 0.08 < lit.mean() < 0.9 and not lit[0, 0]
+    # The same pixels are covered (silhouettes agree up to edge pixels)
+    assert np.mean((a.max(axis=-1) > 0.02) != (b.max(axis=-1) > 0.02)) < 0.05
+    with pytest.raises(ParameterError, match=r"reader options \(nan\) apply to volume "
+                                             r"files"):
+        volume_scene(v, nan=0.0)

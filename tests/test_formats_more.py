@@ -248,3 +248,34 @@ def test10_npz_and_hdf5_claims_bounded(tmp_path):
                                                 r"float32 claims 268435456 bytes of samples, "
                                                 r"more than the 0 bytes"):
         read_volume(tmp_path / "empty.h5")
+
+
+def test11_metaimage_size1_fourth_axis(tmp_path):
+    header = ("ObjectType = Image\nNDims = 4\nDimSize = 6 5 4 1\nElementSpacing = 1 2 3 9\n"
+              "Offset = 4 5 6 7\nElementType = MET_USHORT\nElementDataFile = LOCAL\n")
+    (tmp_path / "a.mha").write_bytes(header.encode() + ramp().astype("<u2").tobytes())
+    v = read_volume(tmp_path / "a.mha")
+    np.testing.assert_array_equal(v.data, ramp())
+    assert v.spacing == (1.0, 2.0, 3.0) and v.origin == (-4.0, -5.0, 6.0)   # LPS -> RAS
+    (tmp_path / "b.mha").write_bytes(header.replace("6 5 4 1", "6 5 2 2").encode()
+                                     + ramp().astype("<u2").tobytes())
+    with pytest.raises(IsoError, match=r"NDims = 4 with DimSize \[6, 5, 2, 2\]"):
+        read_volume(tmp_path / "b.mha")
+
+
+def test12_orientation_codes_agree_with_nibabel():
+    """Volume.orientation against nibabel's aff2axcodes on random rotations, flips,
+    permutations and shears (the greedy assignment keeps three distinct letters)."""
+    nib = pytest.importorskip("nibabel")
+    from isomitsuba.volume import Volume
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        q, _r = np.linalg.qr(rng.normal(size=(3, 3)))
+        lin = q @ np.diag(rng.uniform(0.5, 3, 3))
+        if rng.random() < 0.5:                              # near-axis-aligned too
+            lin = np.eye(3)[rng.permutation(3)] * rng.choice([-1, 1], 3) \
+                * rng.uniform(0.5, 3, 3) + rng.normal(0, 0.05, (3, 3))
+        m = np.eye(4)
+        m[:3, :3] = lin
+        v = Volume(np.zeros((2, 2, 2)), to_object=m, frame="RAS")
+        assert v.orientation == "".join(nib.aff2axcodes(m)), (m, v.orientation)

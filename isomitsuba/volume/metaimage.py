@@ -16,7 +16,7 @@ reads it), ``BinaryDataByteOrderMSB`` / ``ElementByteOrderMSB``, ``CompressedDat
 (zlib), ``HeaderSize`` (bytes to skip in a separate data file; ``-1``: the data are
 its last bytes) and ``ElementDataFile`` (``LOCAL``, or a file name relative to the
 header). Refused: ASCII data (``BinaryData = False``), ``LIST`` and file-name patterns
-(one file per slice), other dimensions than 3.
+(one file per slice), other dimensions than 3 (a fourth axis of size 1 is dropped).
 
 Samples are stored x fastest, then y, then z (channels fastest of all), so the data
 reshape to (Z, Y, X) directly. Geometry: ITK's physical space is LPS millimetres; the
@@ -117,9 +117,22 @@ def read_metaimage(path: str | os.PathLike, *, channel: int | None = None,
 
     # ---------------- Header: dimensions, type, layout, before any data
     ndims = _numbers(path, fields, "ndims", 1, kind=int)[0]
-    if ndims != 3:
+    if ndims not in (3, 4):
         raise VolumeDataError(f"{path}: expected a 3-D MetaImage, found NDims = {ndims}")
-    dims = _numbers(path, fields, "dimsize", 3, kind=int)
+    dims = _numbers(path, fields, "dimsize", ndims, kind=int)
+    if ndims == 4:                          # a size-1 fourth axis is dropped, as elsewhere
+        if dims[3] != 1:
+            raise VolumeDataError(
+                f"{path}: expected a 3-D MetaImage, found NDims = 4 with DimSize {dims} "
+                f"(a fourth axis of size 1 is dropped)")
+        dims = dims[:3]
+        for key, n in (("elementspacing", 4), ("offset", 4), ("transformmatrix", 16)):
+            if key in fields:
+                values = fields[key].split()
+                if len(values) == n:
+                    keep = values[:3] if n == 4 else [values[4 * r + c] for r in range(3)
+                                                      for c in range(3)]
+                    fields[key] = " ".join(keep)
     channels = _numbers(path, fields, "elementnumberofchannels", 1, default=[1],
                         kind=int)[0]
     count = check_samples(path, (*dims, channels), "MetaImage",
