@@ -279,3 +279,41 @@ def test12_orientation_codes_agree_with_nibabel():
         m[:3, :3] = lin
         v = Volume(np.zeros((2, 2, 2)), to_object=m, frame="RAS")
         assert v.orientation == "".join(nib.aff2axcodes(m)), (m, v.orientation)
+
+
+def test13_par_rec_and_mgz_shipped_with_nibabel():
+    """nibabel's own PAR/REC and MGZ test files read as nibabel reads them."""
+    nib = pytest.importorskip("nibabel")
+    data = os.path.join(os.path.dirname(nib.__file__), "tests", "data")
+    for name, options in (("phantom_EPI_asc_CLEAR_2_1.PAR", {"channel": 0}),
+                          ("test.mgz", {"channel": 1})):
+        path = os.path.join(data, name)
+        if not os.path.exists(path):
+            continue
+        img = nib.load(path)
+        v = read_volume(path, **options)
+        assert v.shape_xyz == img.shape[:3] and v.frame == "RAS"
+        np.testing.assert_allclose(v.grid_to_object(), img.affine, atol=1e-5)
+        expected = np.asarray(img.dataobj)
+        if expected.ndim == 4:
+            expected = expected[..., options["channel"]]
+        np.testing.assert_allclose(v.data, expected.transpose(2, 1, 0), rtol=1e-6)
+
+
+def test14_analyze_pair(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    affine = np.diag([-2.0, 3.0, 4.0, 1.0])
+    nib.save(nib.AnalyzeImage(ramp().transpose(2, 1, 0).astype(np.int16), affine),
+             str(tmp_path / "a.hdr"))
+    for name in ("a.hdr", "a.img"):
+        v = read_volume(tmp_path / name)
+        np.testing.assert_array_equal(v.data, ramp())
+        assert v.spacing == (2.0, 3.0, 4.0) and v.orientation == "LAS"
+
+
+def test15_spacing_as_a_string_in_python(tmp_path):
+    np.save(tmp_path / "a.npy", ramp())
+    assert read_volume(tmp_path / "a.npy", spacing="1,1,2").spacing == (1.0, 1.0, 2.0)
+    from isomitsuba.errors import VolumeDataError
+    with pytest.raises(VolumeDataError, match=r"spacing must be a number or 3 numbers"):
+        read_volume(tmp_path / "a.npy", spacing="1,x")

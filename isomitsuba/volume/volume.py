@@ -44,8 +44,15 @@ FRAMES = (None, "RAS")
 
 
 def _triple(name: str, value, *, positive: bool) -> tuple[float, float, float]:
-    """Validate a per-axis (X, Y, Z) triple; a scalar is broadcast to all axes."""
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    """Validate a per-axis (X, Y, Z) triple; a scalar is broadcast to all axes. A string
+    such as ``"1,1,2"`` or ``"1 1 2"`` is read as its numbers."""
+    if isinstance(value, str):
+        value = [v for v in value.replace(",", " ").split()]
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise VolumeDataError(f"{name} must be a number or 3 numbers (X, Y, Z), got "
+                              f"{value!r}") from e
     if arr.size == 1:
         arr = np.repeat(arr, 3)
     if arr.size != 3:
