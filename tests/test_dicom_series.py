@@ -1,6 +1,7 @@
 """DICOM series in real-world folders (issue 14): one series chosen by
 SeriesInstanceUID while other series' files (JPEG 2000 ones included) are ignored,
-nested export trees searched, several series listed, MOSAIC images refused clearly.
+nested export trees searched, several series listed, Siemens MOSAIC images un-tiled
+(or refused with the reason).
 Uses pydicom's and nibabel's shipped test files where present."""
 
 import os
@@ -92,18 +93,80 @@ def test04_unreadable_neighbour_named_when_it_matters(tmp_path):
         read_volume(paths[0])
 
 
-def test05_mosaic_refused_clearly(tmp_path):
+def test05_mosaic_tag_without_csa_refused(tmp_path):
+    """A slice marked MOSAIC without Siemens' CSA header: in a series, named as the
+    odd one out; alone, refused with nibabel's reason (it cannot be un-tiled)."""
+    pytest.importorskip("nibabel")
     paths = write_dicom_series(tmp_path, ramp())
     ds = pydicom.dcmread(paths[1])
     ds.ImageType = ["ORIGINAL", "PRIMARY", "M", "MOSAIC"]
     ds.save_as(paths[1])
-    with pytest.raises(VolumeFormatError, match=r"slice0001\.dcm: Siemens MOSAIC image .* "
-                                                r"is not un-tiled by isomitsuba: convert it "
-                                                r"first \(e\.g\. dcm2niix\)"):
+    with pytest.raises(VolumeDataError, match=r"series of 4 files, 1 of them Siemens "
+                                              r"MOSAIC images .*give one file, e\.g\. "
+                                              r".*slice0001\.dcm"):
         read_volume(tmp_path)
+    with pytest.raises(VolumeFormatError, match=r"slice0001\.dcm: unreadable Siemens MOSAIC "
+                                                r"image \(tile count unknown; not un-tiled\): "
+                                                r"ValueError: nibabel does not see a MOSAIC"):
+        read_volume(paths[1])
+
+
+def _siemens_mosaic(tmp_path) -> Path:
+    """nibabel's Siemens DWI mosaic (48 tiles of 128 x 128 in 896 x 896, CSA header),
+    its zeroed pixel data replaced by a pattern that names each tile: the value of
+    pixel (r, c) of tile t is 80 t + 10 (r % 4) + (c % 10) (12 bits: BitsStored)."""
+    import gzip
     nib = pytest.importorskip("nibabel")
-    mosaic = Path(os.path.dirname(nib.__file__)) / "tests" / "data" / "0.dcm"
-    if mosaic.exists():          # nibabel's Siemens mosaic: 48 slices in 256 x 256
-        with pytest.raises(VolumeFormatError, match=r"0\.dcm: Siemens MOSAIC image \(48 "
-                                                    r"slices tiled in one 256 x 256 image\)"):
-            read_volume(mosaic)
+    source = Path(os.path.dirname(nib.__file__)) / "nicom" / "tests" / "data" / \
+        "siemens_dwi_1000.dcm.gz"
+    if not source.exists():
+        pytest.skip("nibabel's siemens_dwi_1000.dcm.gz is not installed")
+    ds = pydicom.dcmread(gzip.open(source))
+    mosaic = np.zeros((896, 896), np.uint16)
+    r, c = np.mgrid[0:128, 0:128]
+    for t in range(48):
+        row, col = divmod(t, 7)
+        mosaic[128 * row:128 * (row + 1), 128 * col:128 * (col + 1)] = \
+            80 * t + 10 * (r % 4) + c % 10
+    ds.PixelData = mosaic.tobytes()
+    path = tmp_path / "dwi.dcm"
+    ds.save_as(path)
+    return path
+
+
+def test06_mosaic_untiled(tmp_path):
+    """Each tile becomes one slice, in tile order, rows along grid Y and columns
+    along X; the geometry is nibabel's (CSA slice normal, corrected position) in RAS."""
+    nib = pytest.importorskip("nibabel")
+    from nibabel.nicom import dicomwrappers
+    path = _siemens_mosaic(tmp_path)
+    v = read_volume(path)
+    assert v.shape_xyz == (128, 128, 48) and v.frame == "RAS"
+    r, c = np.mgrid[0:128, 0:128]
+    for t in (0, 1, 7, 47):
+        np.testing.assert_array_equal(v.data[t], 80 * t + 10 * (r % 4) + c % 10)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        w = dicomwrappers.wrapper_from_data(pydicom.dcmread(path))
+    # Node (x = column, y = row, z = slice) sits where nibabel puts voxel (row, col, z)
+    lps = w.affine @ [5, 3, 7, 1]                       # row 5, column 3, slice 7
+    np.testing.assert_allclose(v.grid_to_object() @ [3, 5, 7, 1],
+                               [-lps[0], -lps[1], lps[2], 1], atol=1e-9)
+    # Slices 3 mm apart along the CSA normal, pixels 1.797 mm
+    assert v.spacing == pytest.approx((1.796875, 1.796875, 3.0), rel=1e-5)
+
+
+def test07_mosaic_series_and_broken_mosaic(tmp_path):
+    path = _siemens_mosaic(tmp_path)
+    shutil.copy(path, tmp_path / "dwi2.dcm")
+    with pytest.raises(VolumeDataError, match=r"2 of them Siemens MOSAIC images \(each a "
+                                              r"whole volume.*give one file"):
+        read_volume(tmp_path)
+    assert read_volume(tmp_path / "dwi2.dcm").shape_xyz == (128, 128, 48)
+    nib = pytest.importorskip("nibabel")
+    broken = Path(os.path.dirname(nib.__file__)) / "tests" / "data" / "0.dcm"
+    if broken.exists():   # 48 tiles in 256 x 256: tiles of 36.57 pixels, nibabel refuses
+        with pytest.raises(VolumeFormatError, match=r"0\.dcm: unreadable Siemens MOSAIC "
+                                                    r"image \(48 tiles; not un-tiled\)"):
+            read_volume(broken)

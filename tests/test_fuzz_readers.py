@@ -39,4 +39,4 @@ def test_seeds_are_valid(targets, tmp_path):
             read_path = (target.setup(path.parent) or path) if target.setup else path
             path.write_bytes(seed)
             v = read_volume(read_path, **target.options)
-            assert v.shape_xyz == (5, 4, 3), target.name
+            assert v.shape_xyz == target.shape, target.name

@@ -65,6 +65,7 @@ class Target:
     setup: object = None             # setup(workdir) -> folder to read (DICOM) or None
                                      # (read the file), after writing companion files
     seeds: tuple = ()                # alternative seeds (the "sniff" target)
+    shape: tuple = (5, 4, 3)         # the seed's volume (X, Y, Z)
 
 
 # ------------------------------------------------------------------ seed files
@@ -181,6 +182,22 @@ def _optional(module: str):
         return None
 
 
+def _mosaic_seed(nib) -> bytes | None:
+    """nibabel's Siemens DWI mosaic (48 tiles of 128 x 128, CSA header), if shipped."""
+    import gzip
+    import io
+    source = Path(nib.__file__).parent / "nicom" / "tests" / "data" / \
+        "siemens_dwi_1000.dcm.gz"
+    pydicom = _optional("pydicom")
+    if pydicom is None or not source.exists():
+        return None
+    ds = pydicom.dcmread(gzip.open(source))
+    ds.PixelData = (np.arange(896 * 896, dtype=np.uint16) % 4096).tobytes()
+    out = io.BytesIO()
+    ds.save_as(out)
+    return out.getvalue()
+
+
 def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
     """Targets of the readers of issue 14 (.npz, HDF5, TIFF, MetaImage, nibabel's MGH /
     Analyze), each only where its library is installed."""
@@ -231,6 +248,10 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
         t["analyze"] = Target("analyze", (workdir / "seed.hdr").read_bytes(), 348,
                               "seed.hdr", setup=_companion(
                                   {"seed.img": (workdir / "seed.img").read_bytes()}))
+        mosaic = _mosaic_seed(nib)
+        if mosaic is not None:
+            t["dicom-mosaic"] = Target("dicom-mosaic", mosaic, len(mosaic) - 896 * 896 * 2,
+                                       "mosaic.dcm", shape=(128, 128, 48))
     return t
 
 
@@ -346,4 +367,4 @@ def fuzz(target: Target, workdir: Path, examples: int, *, derandomize: bool = Tr
 TARGETS = ["den", "vol", "npy", "raw", "raw-explicit", "nrrd-raw", "nrrd-gzip",
            "nrrd-ascii", "nrrd-channels", "nifti", "nifti2", "nifti-gz", "dicom",
            "npz", "npz-compressed", "hdf5", "tiff", "tiff-imagej", "metaimage",
-           "metaimage-mhd", "mgh", "mgz", "analyze", "sniff"]
+           "metaimage-mhd", "mgh", "mgz", "analyze", "dicom-mosaic", "sniff"]

@@ -10,9 +10,9 @@ series are ignored**, compressed ones included (their data sets are parsed for t
 UID, their pixel data never decoded). The chosen series must use an uncompressed
 transfer syntax (implicit or explicit VR little endian, explicit VR big endian);
 compressed ones are refused with a message, as are a deflated data set in any file
-(it is not inflated to read its UID), multi-frame files, colour
-(``SamplesPerPixel > 1``) images and Siemens MOSAIC images (several slices tiled in
-one image: not un-tiled here; convert them to NIfTI with dcm2niix).
+(it is not inflated to read its UID), multi-frame files and colour
+(``SamplesPerPixel > 1``) images. A Siemens MOSAIC image (the slices of one volume
+tiled in one image) is a volume of its own, un-tiled by :mod:`.mosaic` (nibabel).
 
 Slice order and geometry (all in DICOM patient coordinates, LPS millimetres, then
 converted to **RAS+**, the frame shared with the NIfTI and NRRD readers):
@@ -44,6 +44,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import check_samples, make_volume, require
+from .mosaic import mosaic_slices, read_mosaic
 from .volume import Volume
 
 PREAMBLE = 128
@@ -155,29 +156,11 @@ def _parse(pydicom, path: Path) -> _File | None:
                                 f"{type(e).__name__}: {e}") from e
 
 
-def _mosaic_slices(ds) -> int:
-    """Slices tiled in a Siemens MOSAIC image (0: not a mosaic)."""
-    kinds = [str(v).upper() for v in (ds.get("ImageType") or [])]
-    count = ds.get((0x0019, 0x100A))
-    if "MOSAIC" in kinds or count is not None:
-        try:
-            return max(int(count.value), 2) if count is not None else 2
-        except (TypeError, ValueError):
-            return 2
-    return 0
-
-
 def _read_slice(pydicom, file: _File) -> _Slice:
     """Check one image of the chosen series; what it contributes to the volume."""
     path, ds, syntax = file.path, file.dataset, file.syntax
     if syntax not in _UNCOMPRESSED:
         raise _syntax_error(pydicom, path, syntax)
-    mosaic = _mosaic_slices(ds)
-    if mosaic:
-        raise VolumeFormatError(
-            f"{path}: Siemens MOSAIC image ({mosaic if mosaic > 2 else 'several'} slices "
-            f"tiled in one {ds.get('Columns')} x {ds.get('Rows')} image) is not un-tiled "
-            f"by isomitsuba: convert it first (e.g. dcm2niix) and read the NIfTI")
     try:
         info = dict(
             rows=int(ds.Rows), columns=int(ds.Columns),
@@ -364,9 +347,24 @@ def _read_series(pydicom, path, files, parsed: list[_File], own: _File | None,
             f"{path}: no DICOM image slices found among {len(files)} files"
             + (" (searched the folder and its sub-folders)" if own is None else "")
             + f" (expected Part-10 files, 'DICM' at byte {PREAMBLE}, with pixel data)")
+    series = _choose_series(path, parsed, own)
+    # ---------------- A Siemens MOSAIC file is a whole volume (slices tiled): the one
+    # named, or the only file of its series
+    if own is not None and mosaic_slices(own.dataset):
+        series = [own]
+    mosaics = [f for f in series if mosaic_slices(f.dataset)]
+    if mosaics:
+        if len(series) > 1:
+            raise VolumeDataError(
+                f"{path}: DICOM series of {len(series)} files, {len(mosaics)} of them "
+                f"Siemens MOSAIC images (each a whole volume, e.g. a time point): give "
+                f"one file, e.g. {mosaics[0].path}")
+        if series[0].syntax not in _UNCOMPRESSED:
+            raise _syntax_error(pydicom, series[0].path, series[0].syntax)
+        return read_mosaic(series[0].path, series[0].dataset, nan=nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        slices = [_read_slice(pydicom, f) for f in _choose_series(path, parsed, own)]
+        slices = [_read_slice(pydicom, f) for f in series]
 
     if len(slices) < 2:
         raise VolumeDataError(
