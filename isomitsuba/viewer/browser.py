@@ -25,18 +25,18 @@ CHROMEDRIVER = "/usr/bin/chromedriver"
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                   "--no-first-run", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync",
-                  "--disable-dev-shm-usage", "--window-size=1000,760")
+                  "--disable-dev-shm-usage", "--window-size=1000,820")
 URL_LINE = re.compile(r"at (http://127\.0\.0\.1:\d+/)")
 
 
 class ViewerServer:
     """``isomitsuba view SOURCE --no-browser --port 0 ARGS`` in a subprocess."""
 
-    def __init__(self, source, *args, timeout: float = 120):
+    def __init__(self, source, *args, timeout: float = 120, env=None):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "isomitsuba.cli", "view", str(source), "--no-browser",
              "--port", "0", *map(str, args)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         self.lines, self.url = [], None
         deadline = time.monotonic() + timeout
         while self.url is None:
@@ -51,6 +51,14 @@ class ViewerServer:
             if time.monotonic() > deadline:
                 self.stop()
                 raise TimeoutError("the viewer did not print its URL in time")
+
+    def rss_mib(self) -> float:
+        """The server's resident memory, MiB (Linux ``/proc``)."""
+        with open(f"/proc/{self.proc.pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+        return float("nan")
 
     @property
     def port(self) -> int:
@@ -70,19 +78,20 @@ class ViewerServer:
         return "".join(self.lines)
 
 
-def chromium():
-    """A headless Chromium (Selenium WebDriver) with a fresh profile; ``quit()`` it."""
+def chromium(*extra_flags):
+    """A headless Chromium (Selenium WebDriver) with a fresh profile and
+    ``CHROMIUM_FLAGS`` plus ``extra_flags``; ``quit()`` it."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for flag in CHROMIUM_FLAGS:
+    for flag in CHROMIUM_FLAGS + extra_flags:
         options.add_argument(flag)
     profile = tempfile.mkdtemp(prefix="isomitsuba-chromium-")
     options.add_argument(f"--user-data-dir={profile}")
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_script_timeout(60)
+    driver.set_script_timeout(300)
     return driver
 
 

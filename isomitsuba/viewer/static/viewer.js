@@ -34,6 +34,7 @@ function send(request) {
   request.id = viewer.nextId++;
   viewer.sentAt[request.id] = performance.now();
   viewer.sentKinds.push(request.type);
+  if (viewer.sentKinds.length > 200) viewer.sentKinds.splice(0, 100);   // bounded
   ws.send(JSON.stringify(request));
   return request.id;
 }
@@ -49,6 +50,11 @@ function drawFrame(meta, blob) {
     const now = performance.now();
     viewer.frames += 1;
     viewer.lastFrame = Object.assign({shownAt: now}, meta);
+    for (const id of Object.keys(viewer.sentAt)) {         // keep the pending ones only
+      if (meta.ack !== null && Number(id) < meta.ack && Number(id) !== isoPending) {
+        delete viewer.sentAt[id];
+      }
+    }
     if (isoPending !== null && meta.ack !== null && meta.ack >= isoPending) {
       viewer.isoLatencies.push(now - viewer.sentAt[isoPending]);
       viewer.isoRenderMs.push(meta.render_ms);
@@ -124,18 +130,23 @@ function drawHistogram(state) {
   const [lo, hi] = state.range, box = $("suggestions");
   box.replaceChildren();
   g.strokeStyle = "#f0c040";
-  for (const s of state.suggestions) {
-    for (const v of s.values) {
-      const x = (v - lo) / (hi - lo) * hist.width;
-      g.beginPath(); g.moveTo(x, 0); g.lineTo(x, hist.height); g.stroke();
-      const b = document.createElement("button");
-      b.type = "button"; b.className = "suggestion";
-      b.textContent = v.toPrecision(3); b.title = s.how;
-      b.style.left = `${x}px`;
-      b.onclick = () => setIso(v);
-      box.append(b);
-    }
+  const marks = state.suggestions.flatMap((s) => s.values.map((v) => ({v, how: s.how})))
+    .sort((a, b) => a.v - b.v);
+  const rowEnd = [];                                 // labels that would overlap: next row
+  for (const {v, how} of marks) {
+    const x = (v - lo) / (hi - lo) * hist.width;
+    g.beginPath(); g.moveTo(x, 0); g.lineTo(x, hist.height); g.stroke();
+    let row = rowEnd.findIndex((end) => x - 18 > end);
+    if (row < 0) { row = rowEnd.length; rowEnd.push(0); }
+    rowEnd[row] = x + 18;
+    const b = document.createElement("button");
+    b.type = "button"; b.className = "suggestion";
+    b.textContent = v.toPrecision(3); b.title = how;
+    b.style.left = `${x}px`; b.style.top = `${row * 17}px`;
+    b.onclick = () => setIso(v);
+    box.append(b);
   }
+  box.style.height = `${17 * Math.max(1, rowEnd.length) + 2}px`;
 }
 
 const toLinear = (c) => (c <= 0.04045 ? c / 12.92 : ((c + 0.055) / 1.055) ** 2.4);
