@@ -119,7 +119,7 @@ STALLED_DDA = textwrap.dedent("""
     mod = types.ModuleType(dda.__name__)
     mod.__file__, mod.__package__ = path, dda.__package__
     exec(compile(open(path).read(), path, "exec"), mod.__dict__)
-    shape.first_cell = mod.first_cell
+    dda.first_cell = mod.first_cell        # what every cell traversal calls
     data = np.fromfunction(lambda z, y, x: x + y + z, (8, 8, 8)).astype(np.float32)
     surf = shape.IsoSurface({"data": data, "iso": 10.5, "traversal": "dda"})
     o = np.array([[-1, -1, -1], [-1, -1, 0.5], [-1, 0.5, -1]], np.float32)   # one per row
@@ -141,7 +141,7 @@ STALLED_MARCH = textwrap.dedent("""
     from isomitsuba import shape
     data = np.fromfunction(lambda z, y, x: x, (8, 8, 8)).astype(np.float32)
     surf = shape.IsoSurface({"data": data, "iso": 5.5, "traversal": "march"})
-    surf.step = 0.0                       # samples never advance
+    surf.grid_traversal.step = 0.0        # samples never advance
     ray = mi.Ray3f(mi.Point3f([-1.0] * 4, [1.5, 2.5, 3.5, 4.5], [3.5] * 4),
                    mi.Vector3f(1, 0, 0))
     ex = np.array(surf.traversal_exhausted(ray))
