@@ -243,8 +243,8 @@ def test06_registries_import_without_a_variant():
                           timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     # 5 methods, 3 estimators, 5 traversals; 7 + 4 traversal + to_world + 2 method +
-    # 6 reader parameters
-    assert done.stdout.split() == ["5", "3", "5", "20"]
+    # 7 reader parameters (dims, dtype, byteorder, channel, origin, nan, cap)
+    assert done.stdout.split() == ["5", "3", "5", "21"]
 
 
 def test07_one_brain_placement(mi):
