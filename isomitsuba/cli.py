@@ -341,12 +341,18 @@ def _info(args) -> int:
     from .data import resolve_data_file
     from .isovalues import OTSU_BINS, suggest
     from .volume.params import load_volume
+    from .volume.volume import NonFiniteError
 
     path = Path(args.volume)
+    props = {"filename": str(path if path.exists() or ":" in str(path)
+                             else resolve_data_file(str(path))), **_reader_options(args)}
+    refused = 0                 # NaN / inf samples, without --nan: counted, shown as min
     try:
-        volume = load_volume({"filename": str(path if path.exists()
-                                               else resolve_data_file(str(path))),
-                              **_reader_options(args)})
+        try:
+            volume = load_volume(props)
+        except NonFiniteError as e:
+            refused = e.count
+            volume = load_volume({**props, "nan": "min"})
     except ValueError as e:
         raise CLIError(cli_spelling(str(e))) from e
     data = volume.data
@@ -360,7 +366,9 @@ def _info(args) -> int:
     print(f"  spacing     {sx:g}, {sy:g}, {sz:g} (X, Y, Z); extent "
           + " x ".join(f"{e:g}" for e in volume.extent))
     _print_geometry(volume)
-    replaced = (f"{volume.nonfinite} NaN/inf read as {volume.nan:g} (--nan)"
+    replaced = (f"{refused} NaN/inf, counted below as the minimum finite sample "
+                f"{volume.nan:g}: render with --nan VALUE (or --nan min)" if refused else
+                f"{volume.nonfinite} NaN/inf read as {volume.nan:g} (--nan)"
                 if volume.nonfinite else "no NaN/inf")
     print(f"  samples     {volume.source_dtype} as read (float32 here); {replaced}"
           + ("; capped: padded by one node of the minimum (--cap)" if args.cap else ""))
@@ -423,9 +431,10 @@ def _add_reader_options(parser) -> None:
                             "directions)")
     group.add_argument("--origin", metavar="X,Y,Z",
                        help="position of node (0, 0, 0), replacing the file's")
-    group.add_argument("--nan", type=float, metavar="VALUE",
-                       help="read NaN / inf samples as VALUE (e.g. the background); "
-                            "default: refused")
+    group.add_argument("--nan", metavar="VALUE|min",
+                       help="read NaN / inf samples as VALUE (e.g. the background; min: "
+                            "the smallest finite sample); default: refused (info counts "
+                            "them)")
     group.add_argument("--cap", action="store_true",
                        help="close surfaces at the grid boundary (pad one node of the "
                             "data minimum)")

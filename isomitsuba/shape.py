@@ -25,9 +25,10 @@ directly (no triangle mesh in between).
      - Files with several channels (NRRD, NIfTI, TIFF, MetaImage, ...): the one to
        use. (Default: refused)
    * - nan
-     - float
+     - float or string
      - The value of NaN / +-inf samples, e.g. the background outside a resampled
-       scan's field of view. (Default: such samples are refused)
+       scan's field of view, or ``"min"``: the smallest finite sample. (Default: such
+       samples are refused)
    * - cap
      - boolean
      - Close surfaces that reach the grid boundary: the volume is padded by one node

@@ -109,6 +109,11 @@ def test06_nan_option_fills_and_counts(tmp_path):
     assert v.with_geometry(spacing=2).nonfinite == 31
     with pytest.raises(VolumeDataError, match=r"nan must be a finite"):
         Volume(data, nan=float("inf"))
+    assert read_volume(path, nan="min").nan == 1.0          # the only finite value
+    from isomitsuba.volume.volume import NonFiniteError
+    with pytest.raises(NonFiniteError) as e:
+        read_volume(path)
+    assert e.value.count == 31 and str(e.value).startswith(str(path))
     assert np.isnan(data[0]).all()          # the caller's array is left alone
 
 
@@ -122,8 +127,13 @@ def test07_nan_through_the_cli_and_nifti(tmp_path, capsys):
     affine[:3, 3] = (32, -40, -16)
     path = tmp_path / "anatomical.nii"
     nib.save(nib.Nifti1Image(data, affine), str(path))
-    assert main(["info", str(path)]) == 2
+    assert main(["info", str(path)]) == 0           # described, with the count
+    assert ("11520 NaN/inf, counted below as the minimum finite sample 0: render with "
+            "--nan VALUE (or --nan min)") in capsys.readouterr().out
+    assert main(["render", str(path), "-o", "/nonexistent/x.exr"]) == 2
     assert "give the option --nan VALUE" in capsys.readouterr().err
+    assert main(["info", str(path), "--nan", "min"]) == 0
+    assert "11520 NaN/inf read as 0 (--nan)" in capsys.readouterr().out
     assert main(["info", str(path), "--nan", "0"]) == 0
     out = capsys.readouterr().out
     assert "11520 NaN/inf read as 0 (--nan)" in out

@@ -7,6 +7,7 @@ than that), and only then allocate. These helpers keep the messages alike.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import os
 from contextlib import contextmanager
@@ -129,13 +130,16 @@ def decompress(path, fileobj, encoding: str, n_bytes: int, *, at_most=False) -> 
 
 @contextmanager
 def naming(path) -> Iterator[None]:
-    """Prefix a :class:`VolumeDataError` raised inside with the file's path."""
+    """Prefix a :class:`VolumeDataError` raised inside with the file's path (the same
+    type and attributes, e.g. :class:`NonFiniteError`'s ``count``)."""
     try:
         yield
     except VolumeDataError as e:
         if str(e).startswith(f"{path}:"):
             raise
-        raise VolumeDataError(f"{path}: {e}") from e
+        named = copy.copy(e)
+        named.args = (f"{path}: {e}",)
+        raise named from e
 
 
 def make_volume(path, data: np.ndarray, **geometry) -> Volume:

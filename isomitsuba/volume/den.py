@@ -26,6 +26,7 @@ import struct
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
+from ._common import make_volume
 from .volume import MAX_SAMPLES, Volume
 
 HEADER_SIZE = 62
@@ -97,10 +98,7 @@ def read_den(path: str | os.PathLike, *, nan=None) -> Volume:
         # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
         data = np.fromfile(f, dtype=np.uint8, count=map_length)
     nx, ny, nz = map_len
-    try:
-        return Volume(data.reshape(nz, ny, nx), nan=nan)
-    except VolumeDataError as e:
-        raise VolumeDataError(f"{path}: {e}") from e
+    return make_volume(path, data.reshape(nz, ny, nx), nan=nan)
 
 
 def write_den(path: str | os.PathLike, data, byteorder: str = "<") -> None:

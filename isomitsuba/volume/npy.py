@@ -15,7 +15,7 @@ import tokenize
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import drop_size1
+from ._common import drop_size1, make_volume
 from .volume import MAX_SAMPLES, Volume
 
 MAGIC = np.lib.format.MAGIC_PREFIX
@@ -102,9 +102,6 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
     except (ValueError, EOFError, OSError, OverflowError) as e:
         raise VolumeFormatError(f"{path}: malformed .npy file: {e}") from e
     del mapped
-    try:
-        return Volume(data,
-                      spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
-                      origin=(0.0, 0.0, 0.0) if origin is None else origin, nan=nan)
-    except VolumeDataError as e:
-        raise VolumeDataError(f"{path}: {e}") from e
+    return make_volume(path, data,
+                       spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
+                       origin=(0.0, 0.0, 0.0) if origin is None else origin, nan=nan)

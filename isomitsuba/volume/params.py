@@ -11,7 +11,8 @@ spelled alike everywhere (XML, Python, and ``--NAME`` on the command line):
   ``origin``: ``X,Y,Z``, the position of node (0, 0, 0); both replace the file's;
 - ``dims`` (``"X,Y,Z"`` or ``"XxYxZ"``), ``dtype``, ``byteorder``: raw files;
 - ``channel``: multi-channel files;
-- ``nan``: the value of NaN / +-inf samples (default: refused), any format;
+- ``nan``: the value of NaN / +-inf samples, a number or ``min`` (the smallest finite
+  sample); default: refused; any format;
 - ``cap``: close surfaces at the grid boundary (:meth:`Volume.capped`), files and
   ``data`` alike.
 
@@ -58,7 +59,8 @@ def _numbers(name: str, value, count: int, kind=float) -> tuple:
             and (kind is float or all(v == int(v) for v in values))):
         what = ("integers X,Y,Z" if kind is int and count == 3 else "an integer" if kind
                 is int else "a number or three numbers X,Y,Z" if name == "spacing" else
-                "three numbers X,Y,Z" if count == 3 else "a number")
+                "three numbers X,Y,Z" if count == 3 else
+                "a number or min" if name == "nan" else "a number")
         raise ParameterError(f'isosurface: {name} must be {what}, got "{value}"')
     return tuple(kind(v) for v in values)
 
@@ -83,7 +85,10 @@ def load_volume(props) -> Volume:
     if origin is not None:
         origin = _numbers("origin", origin, 3)
     nan = get(props, "nan")
-    nan = None if nan is None else _numbers("nan", nan, 1)[0]
+    if nan is not None and not (isinstance(nan, str) and nan.strip() == "min"):
+        nan = _numbers("nan", nan, 1)[0]
+    elif nan is not None:
+        nan = "min"
     if filename is not None:
         dims = get(props, "dims")
         channel = get(props, "channel")

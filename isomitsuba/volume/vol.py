@@ -30,6 +30,7 @@ import struct
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
+from ._common import make_volume
 from .volume import MAX_SAMPLES, Volume
 
 HEADER_SIZE = 48
@@ -113,10 +114,8 @@ def read_vol(path: str | os.PathLike, *, nan=None) -> Volume:
 
         # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
         data = np.fromfile(f, dtype="<f4", count=count)
-    try:
-        return Volume(data.reshape(nz, ny, nx), spacing=spacing, origin=origin, nan=nan)
-    except VolumeDataError as e:
-        raise VolumeDataError(f"{path}: {e}") from e
+    return make_volume(path, data.reshape(nz, ny, nx), spacing=spacing, origin=origin,
+                       nan=nan)
 
 
 def write_vol(path: str | os.PathLike, volume: Volume) -> None:

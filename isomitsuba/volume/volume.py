@@ -97,6 +97,15 @@ def _is_axis_aligned(m: np.ndarray) -> bool:
     return bool(np.all(np.diag(lin) > 0) and np.count_nonzero(lin - np.diag(np.diag(lin))) == 0)
 
 
+class NonFiniteError(VolumeDataError):
+    """Samples are NaN or +-inf and no ``nan`` value was given; ``count`` says how
+    many (``isomitsuba info`` reports it)."""
+
+    def __init__(self, message: str, count: int = 0):
+        super().__init__(message)
+        self.count = count
+
+
 @dataclass(frozen=True, eq=False)
 class Volume:
     """Scalar samples on a node-centred grid (see the module docstring for conventions).
@@ -118,10 +127,11 @@ class Volume:
         What object space is: ``"RAS"`` for the patient frame of medical files (RAS+
         millimetres: x to the patient's right, y anterior, z superior; NIfTI, DICOM,
         NRRD patient spaces), None for a frame the file does not name.
-    nan : float, optional
+    nan : float or ``"min"``, optional
         The value of NaN and +-inf samples (e.g. the background of a resampled scan
-        whose outside of the field of view is NaN); their count is kept in
-        ``nonfinite``. Default None: such samples are refused.
+        whose outside of the field of view is NaN; ``"min"``: the smallest finite
+        sample); their count is kept in ``nonfinite`` and the value used in ``nan``.
+        Default None: such samples are refused (:class:`NonFiniteError`).
 
     Outcomes for awkward data (see ``docs/volumes.md``): NaN/inf samples, fewer than 2
     samples along an axis, more than :attr:`MAX_SAMPLES` samples are refused
@@ -134,7 +144,7 @@ class Volume:
     origin: tuple[float, float, float] | float | None = None
     to_object: np.ndarray | None = None
     frame: str | None = None
-    nan: float | None = None
+    nan: float | str | None = None
     #: How many samples were NaN or +-inf in the input (replaced by ``nan``)
     nonfinite: int = field(default=0, init=False)
     #: The samples' type before the conversion to float32 (e.g. ``"uint8"``)
@@ -166,14 +176,25 @@ class Volume:
         if bad.any():
             k, j, i = np.argwhere(bad)[0]
             if self.nan is None:
-                raise VolumeDataError(
+                raise NonFiniteError(
                     f"volume contains {int(bad.sum())} NaN/inf samples (first at x={i}, "
                     f"y={j}, z={k}: {arr[k, j, i]}): give the option nan=VALUE to read "
-                    f"them as VALUE (e.g. the background), or clean the data first "
-                    f"(values beyond float32's range count as inf)")
-            fill = float(self.nan)
+                    f"them as VALUE (e.g. the background; nan=min: the smallest finite "
+                    f"sample), or clean the data first (values beyond float32's range "
+                    f"count as inf)", count=int(bad.sum()))
+            if isinstance(self.nan, str) and self.nan == "min":
+                if bad.all():
+                    raise VolumeDataError("nan=min: the volume has no finite sample")
+                fill = float(np.min(arr, where=~bad, initial=np.inf))
+            else:
+                try:
+                    fill = float(self.nan)
+                except (TypeError, ValueError):
+                    fill = float("nan")
             if not np.isfinite(np.float32(fill)):
-                raise VolumeDataError(f"nan must be a finite float32 value, got {self.nan!r}")
+                raise VolumeDataError(f"nan must be a finite float32 value or 'min', got "
+                                      f"{self.nan!r}")
+            object.__setattr__(self, "nan", fill)
             arr = arr.copy()  # never the caller's array
             arr[bad] = fill
             object.__setattr__(self, "nonfinite", int(bad.sum()))
