@@ -595,8 +595,12 @@ class IsoSurfaceStandIn(mi.Mesh):
     use :attr:`isosurface` to intersect the real surface.
     """
 
+    #: What it stands in for, made from the props (a subclass may place another type
+    #: with the same API: the bricks of ``isomitsuba.distributed``)
+    surface_type = IsoSurface
+
     def __init__(self, props):
-        self.isosurface = IsoSurface(props)
+        self.isosurface = self.surface_type(props)
         mesh_props = mi.Properties()
         for key in props.keys():            # pass the BSDF on, mark everything read
             value = props[key]

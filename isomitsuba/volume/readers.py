@@ -6,7 +6,7 @@ reader accepts. Adding one is a module with a reader function plus one entry her
 
 How :func:`read_volume` chooses:
 
-1. a folder is a DICOM series;
+1. a folder is a Zarr / OME-Zarr store if it holds Zarr metadata, else a DICOM series;
 2. a known extension (case-insensitive; the longest wins: ``.nii.gz`` before ``.gz``)
    picks its format;
 3. otherwise the first bytes decide (magic numbers: ``\\x93NUMPY``, ``NRRD``, ``VOL``,
@@ -34,6 +34,7 @@ from .den import HEADER_SIZE as DEN_HEADER_SIZE, read_den
 from .dicom import read_dicom, sniff as sniff_dicom
 from .nifti import read_nifti, sniff as sniff_nifti
 from .npy import MAGIC as NPY_MAGIC, read_npy
+from .omezarr import is_store as is_zarr_store, read_zarr
 from .nrrd import MAGIC as NRRD_MAGIC, read_nrrd
 from .raw import read_raw
 from .vol import MAGIC as VOL_MAGIC, VERSION as VOL_VERSION, read_vol
@@ -80,9 +81,12 @@ FORMATS: tuple[Format, ...] = (
            extra="dicom"),
     Format("VolPack .den", read_den, (".den",), _sniff_den),
     Format("raw", read_raw, (".raw",), None, options=("shape_xyz", "dtype", "byteorder")),
+    # Stores are folders: recognised by their metadata files (omezarr.is_store)
+    Format("Zarr", read_zarr, (".zarr",), None, options=("level", "memory"), extra="dask"),
 )
 _BY_NAME = {f.name: f for f in FORMATS}
 DICOM = _BY_NAME["DICOM"]
+ZARR = _BY_NAME["Zarr"]
 RAW = _BY_NAME["raw"]
 
 #: Extension -> reader, for every extension some format claims.
@@ -118,7 +122,7 @@ def format_of(path: str | os.PathLike, options=()) -> Format:
     """
     path = Path(path)
     if path.is_dir():
-        return DICOM
+        return ZARR if is_zarr_store(path) else DICOM
     fmt = _by_extension(path)
     if not path.exists():
         raise FileNotFoundError(errno.ENOENT, "volume file not found", str(path))
@@ -144,7 +148,9 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
     - ``spacing``, ``origin`` (X, Y, Z), any format: replace the file's own (the grid
       axes keep their directions; see :meth:`Volume.with_geometry`);
     - ``shape_xyz``, ``dtype``, ``byteorder``: raw files (see :mod:`.raw`);
-    - ``channel``: NRRD and NIfTI files with a channel axis.
+    - ``channel``: NRRD and NIfTI files with a channel axis;
+    - ``level``, ``memory``: Zarr / OME-Zarr stores (pyramid level, or a budget in bytes
+      for the finest level that fits; see :mod:`.omezarr`).
 
     An option the chosen format does not take, or an unknown one, is refused with
     :class:`VolumeFormatError`; a missing file raises :class:`FileNotFoundError`

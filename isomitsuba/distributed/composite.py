@@ -1,0 +1,395 @@
+"""The client side of data-parallel rendering: a scene whose iso-surfaces are traced by
+bricks on Dask workers, their hits composited by nearest ``t`` (see :mod:`.bricks`).
+
+:func:`render_bricks` renders one sensor of an XML scene; :func:`bricked_scene` loads
+the scene (a context manager: the bricks live on the workers while it is open) for
+renders of your own. Inside, each ``<shape type="isosurface">`` is a
+:class:`BrickedSurface`: the same Python-shape API as
+:class:`~isomitsuba.shape.IsoSurface`, answered by the cluster.
+
+The volume comes from the shape's ``filename`` (Zarr / OME-Zarr stores open lazily,
+so each worker reads only its bricks' chunks; other formats are read on the client and
+sent to the workers) or from a dask array of the caller's (``volume=``, tensor order
+(Z, Y, X), with ``spacing`` / ``origin`` in point order (X, Y, Z)).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ParameterError
+from . import bricks as B
+from .cluster import ClusterError, connect
+
+_SESSION = None          # the session whose scene is being loaded (see bricked_scene)
+_COUNTER = itertools.count()
+
+
+@dataclass
+class LazyVolume:
+    """A volume whose samples stay where they are: a (Z, Y, X) dask array and its
+    geometry (spacing, origin in point order; no general affine)."""
+
+    array: object
+    spacing: tuple = (1.0, 1.0, 1.0)
+    origin: tuple = (0.0, 0.0, 0.0)
+    to_object: object = None
+
+    def grid_to_object(self) -> np.ndarray:
+        from ..volume import Volume
+        return Volume.grid_to_object(self)   # only reads spacing, origin, to_object
+
+    @property
+    def shape_xyz(self):
+        nz, ny, nx = self.array.shape
+        return nx, ny, nz
+
+
+def open_lazy(path, *, level=None, memory=None, spacing=None, **options) -> LazyVolume:
+    """A volume file as a :class:`LazyVolume`: Zarr / OME-Zarr lazily (``level`` or a
+    ``memory`` budget in bytes picks the pyramid level), other formats read here and
+    wrapped (``options``: the reader's, as for :func:`~isomitsuba.volume.read_volume`)."""
+    import dask.array as da
+
+    from ..volume import format_of, read_volume
+    from ..volume import omezarr as zarr_reader
+    if format_of(path).name in zarr_reader.FORMAT_NAMES:
+        store = zarr_reader.open_zarr(path, level=level, memory=memory)
+        return LazyVolume(store.array, store.spacing if spacing is None else
+                          tuple(np.broadcast_to(np.asarray(spacing, float), 3)), store.origin)
+    if level is not None or memory is not None:
+        raise ParameterError(f"{path}: level / memory apply to Zarr stores only")
+    volume = read_volume(path, spacing=spacing, **options)
+    return LazyVolume(da.from_array(volume.data, chunks=volume.data.shape), volume.spacing,
+                      volume.origin, volume.to_object)
+
+
+# ------------------------------------------------------------------ the session
+class Session:
+    """The client, the bricks of every iso-surface loaded through it, their futures."""
+
+    def __init__(self, client, bricks_xyz, *, volume=None, level=None, memory=None,
+                 variant, jit_threads=None):
+        self.client = client
+        self.bricks_xyz = B.parse_bricks(bricks_xyz)
+        self.volume, self.level, self.memory = volume, level, memory
+        self.variant, self.jit_threads = variant, jit_threads
+        self.futures = []                       # kept alive: the blocks on the workers
+
+    def close(self):
+        for f in self.futures:
+            f.release()
+        self.futures.clear()
+
+
+def _world_matrix(to_world) -> np.ndarray:
+    """The shape's to_world as a float64 4x4 (as IsoSurface reads it)."""
+    if to_world is None:
+        return np.eye(4)
+    return np.array(to_world.matrix, dtype=np.float64).reshape(4, 4)
+
+
+class BrickedSurface:
+    """An iso-surface whose rays are traced by bricks on the cluster (module doc).
+
+    Hits of :meth:`ray_intersect_preliminary` carry the ray's lane in ``prim_index``;
+    :meth:`compute_surface_interaction` turns them into interactions with the whole
+    grid's node index, as IsoSurface gives. :meth:`hit_error` answers for the
+    interactions of the latest :meth:`ray_intersect_preliminary` (the same wavefront),
+    as the bridge's ``spawn_offset`` asks for them.
+    """
+
+    def __init__(self, props, session: Session):
+        import drjit as dr
+        import mitsuba as mi
+
+        from ..cell import METHODS
+        from ..data import resolve_data_file
+        from ..shape import _check_unknown, _get
+        _check_unknown(props)
+        self.session = session
+        spacing = _get(props, "spacing")
+        spacing = None if spacing is None else np.array(spacing, dtype=np.float64).ravel()
+        filename, data = _get(props, "filename"), _get(props, "data")
+        if session.volume is not None:
+            source = session.volume
+        elif filename is not None:
+            reader = {k: _get(props, k) for k in ("channel",) if _get(props, k) is not None}
+            source = open_lazy(resolve_data_file(str(filename)), level=session.level,
+                               memory=session.memory, spacing=spacing, **reader)
+        elif data is not None:
+            import dask.array as da
+            arr = np.array(data, dtype=np.float32)
+            source = LazyVolume(da.from_array(arr, chunks=arr.shape))
+        else:
+            raise ParameterError('isosurface: give exactly one of "filename" and "data"')
+        if source.array.ndim != 3:
+            raise ParameterError(f"volume must be 3-D (Z, Y, X), got shape "
+                                 f"{source.array.shape}")
+        self.shape_xyz = source.shape_xyz
+        self.method = str(_get(props, "method", "marmitt"))
+        if self.method not in METHODS:
+            raise ParameterError(f'Invalid method "{self.method}", must be one of: '
+                                 f'{", ".join(METHODS)}')
+        shape_params = {k: _get(props, k) for k in B.SHAPE_KEYS if _get(props, k) is not None}
+
+        # ---- Placement: grid -> world of the whole volume; each brick adds its offset
+        self.grid_to_world = _world_matrix(_get(props, "to_world")) @ source.grid_to_object()
+        stretch = float(np.linalg.norm(self.grid_to_world[:3, :3], 2))
+        self.spawn_floor = METHODS[self.method].spawn_floor * stretch
+
+        # ---- Bricks: blocks computed (read) on the workers and kept there
+        client = session.client
+        lo, hi = (float(v) for v in client.compute(
+            [source.array.min(), source.array.max()], sync=True))
+        self._range = (lo, hi)
+        ghosted, offsets = B.split(source.array, session.bricks_xyz)
+        blocks = ghosted.to_delayed()
+        token = f"{ghosted.name}-{next(_COUNTER)}-{sorted(shape_params.items())}"
+        self._blocks = []
+        for index, offset in offsets.items():
+            future = client.compute(blocks[index])
+            session.futures.append(future)
+            meta = {"key": f"{token}-{index}", "offset": offset, "shape": shape_params,
+                    "grid_to_world": self.grid_to_world.tolist(),
+                    "shape_xyz": self.shape_xyz, "variant": session.variant,
+                    "jit_threads": session.jit_threads}
+            self._blocks.append((future, meta))
+        iso = _get(props, "iso")
+        self.set_iso(0.5 * (lo + hi) if iso is None else iso)
+        self._no_shape = dr.zeros(mi.ShapePtr)
+        self._shape_ptr = self._no_shape
+        self._hit = None
+
+    # ------------------------------------------------------------- parameters
+    @property
+    def iso(self) -> float:
+        return self._iso_value
+
+    def set_iso(self, iso: float):
+        """The iso-value of the next passes; must lie strictly inside the volume's data
+        range (checked here, against the whole volume)."""
+        iso = float(iso)
+        lo, hi = self._range
+        if not np.isfinite(iso) or not lo < iso < hi:
+            raise ParameterError(f"iso-value {iso} must lie strictly within the volume's "
+                                 f"data range ({lo}, {hi})")
+        self._iso_value = iso
+
+    def bind(self, shape):
+        import mitsuba as mi
+        self._shape_ptr = mi.ShapePtr(shape)
+
+    def bbox(self):
+        import mitsuba as mi
+        bb = mi.ScalarBoundingBox3f()
+        for corner in itertools.product((0, 1), repeat=3):
+            p = self.grid_to_world @ np.array([c * (n - 1) for c, n in
+                                               zip(corner, self.shape_xyz)] + [1.0])
+            bb.expand(mi.ScalarPoint3f(p[:3]))
+        return bb
+
+    def primitive_count(self) -> int:
+        return 1
+
+    # ------------------------------------------------------------- the passes
+    def _pass(self, ray, active, mode):
+        """Send the active rays to every brick; (lanes sent, per-brick results)."""
+        import drjit as dr
+
+        n = dr.width(ray)
+        dr.eval(ray, active)
+        lanes = np.flatnonzero(np.broadcast_to(np.array(active, dtype=bool), (n,)))
+        rays = {"o": np.ascontiguousarray(np.broadcast_to(
+                    np.array(ray.o, dtype=np.float32), (3, n)).T[lanes]),
+                "d": np.ascontiguousarray(np.broadcast_to(
+                    np.array(ray.d, dtype=np.float32), (3, n)).T[lanes]),
+                "maxt": np.ascontiguousarray(np.broadcast_to(
+                    np.array(ray.maxt, dtype=np.float32), (n,))[lanes])}
+        if lanes.size == 0:
+            return n, lanes, []
+        client = self.session.client
+        [shared] = client.scatter([rays], broadcast=True, hash=False)   # the one broadcast
+        futures = [client.submit(B.trace_brick, block, meta, shared, self._iso_value, mode,
+                                 pure=False, retries=1) for block, meta in self._blocks]
+        try:
+            results = client.gather(futures)
+        except Exception as e:
+            raise _cluster_error(e) from e
+        finally:
+            for f in futures:
+                f.release()
+            shared.release()
+        return n, lanes, results
+
+    def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
+        """Nearest hit over the bricks (``t = inf`` where none)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        n, lanes, results = self._pass(ray, mi.Bool(active), "hit")
+        # ---- Composite: the nearest t (float64, with its residual) over the bricks
+        best = np.full(n, np.inf)
+        hit = {"t": np.full(n, np.inf, np.float32), "dt": np.zeros(n, np.float32),
+               "p": np.zeros((n, 3), np.float32), "n": np.zeros((n, 3), np.float32),
+               "uv": np.zeros((n, 2), np.float32), "err": np.zeros(n, np.float32),
+               "prim": np.zeros(n, np.uint32)}
+        for r in results:
+            if r["idx"].size == 0:
+                continue
+            at = lanes[r["idx"]]
+            t64 = r["t"].astype(np.float64) + r["dt"]
+            closer = t64 < best[at]
+            at = at[closer]
+            best[at] = t64[closer]
+            for key in hit:
+                hit[key][at] = r[key][closer]
+        found = np.isfinite(best)
+        # Per lane, one flat array per component (gathered in compute_surface_interaction)
+        self._hit = {"width": n, "err": mi.Float(hit["err"]), "prim": mi.UInt32(hit["prim"]),
+                     **{k: [mi.Float(np.ascontiguousarray(c)) for c in hit[k].T]
+                        for k in ("p", "n", "uv")}}
+        pi = dr.zeros(mi.PreliminaryIntersection3f, n)
+        valid = mi.Bool(found)
+        pi.valid = valid
+        pi.t = mi.Float(hit["t"])
+        pi.prim_uv = mi.Point2f(mi.Float(hit["dt"]), 0)
+        pi.prim_index = dr.select(valid, dr.arange(mi.UInt32, n), 0)   # the lane
+        pi.shape = dr.select(valid, self._shape_ptr, self._no_shape)
+        return pi
+
+    def compute_surface_interaction(self, ray, pi, ray_flags=0, recursion_depth=0,
+                                    active=True):
+        """The interaction of the composited hit ``pi`` (its lane's record)."""
+        import drjit as dr
+        import mitsuba as mi
+
+        active = mi.Bool(active) & pi.is_valid()
+        lane = pi.prim_index
+        h = self._hit
+
+        def get(kind, key):
+            return kind(*(dr.gather(mi.Float, c, lane, active) for c in h[key]))
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.t = dr.select(active, pi.t, dr.inf)
+        si.p = get(mi.Point3f, "p")
+        si.n = get(mi.Normal3f, "n")
+        si.sh_frame = mi.Frame3f(si.n)
+        si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t
+        si.uv = get(mi.Point2f, "uv")
+        si.wi = dr.select(active, si.to_local(-ray.d), -ray.d)
+        si.shape = pi.shape
+        si.prim_index = dr.gather(mi.UInt32, h["prim"], lane, active)
+        si.time = ray.time
+        si.wavelengths = ray.wavelengths
+        return si
+
+    def hit_error(self, si, active=True):
+        """The bricks' :meth:`IsoSurface.hit_error` of the latest composited hits."""
+        import drjit as dr
+        import mitsuba as mi
+
+        if self._hit is None or dr.width(si.p) != self._hit["width"]:
+            raise RuntimeError("BrickedSurface.hit_error: the interactions are not those "
+                               "of the latest ray_intersect_preliminary")
+        lanes = dr.arange(mi.UInt32, self._hit["width"])
+        return dr.gather(mi.Float, self._hit["err"], lanes, mi.Bool(active))
+
+    def ray_test(self, ray, active=True):
+        """Whether any brick blocks ``ray`` within ``[0, maxt]``."""
+        import mitsuba as mi
+
+        n, lanes, results = self._pass(ray, mi.Bool(active), "test")
+        blocked = np.zeros(n, bool)
+        for r in results:
+            blocked[lanes[r["idx"]]] = True
+        return mi.Bool(blocked)
+
+    def __repr__(self):
+        return (f"BrickedSurface[iso={self.iso}, method={self.method}, bricks="
+                f"{self.session.bricks_xyz}, shape_xyz={self.shape_xyz}]")
+
+
+def _cluster_error(e):
+    """A clear error for what the cluster reported while tracing bricks."""
+    from distributed import KilledWorker
+    if isinstance(e, KilledWorker):
+        return ClusterError(
+            f"a worker died while tracing a brick (out of memory? {e}); use more bricks "
+            f"(--bricks), more workers, or workers with a larger memory_limit")
+    return e
+
+
+# ------------------------------------------------------------------ loading
+def _stand_in_type():
+    """IsoSurfaceStandIn for the current variant, placing a BrickedSurface."""
+    from ..shape import IsoSurfaceStandIn
+
+    class BrickedStandIn(IsoSurfaceStandIn):
+        """A native stand-in whose iso-surface is traced by bricks (module doc)."""
+
+        @staticmethod
+        def surface_type(props):
+            return BrickedSurface(props, _SESSION)
+    return BrickedStandIn
+
+
+@contextlib.contextmanager
+def bricked_scene(scene, bricks, *, cluster=None, volume=None, level=None, memory=None,
+                  variant="llvm_ad_rgb", jit_threads=None, **params):
+    """Load the XML ``scene`` (``params`` as its ``$key``) with every iso-surface split
+    into ``bricks`` = (X, Y, Z) counts on ``cluster``; yield ``(scene, session)``.
+
+    ``volume``: a :class:`LazyVolume` (or a (Z, Y, X) dask array) to use instead of the
+    shapes' files. The bricks are released and a cluster started here is closed on
+    exit."""
+    global _SESSION
+    import mitsuba as mi
+
+    import isomitsuba
+    bricks = B.parse_bricks(bricks)
+    if volume is not None and not isinstance(volume, LazyVolume):
+        volume = LazyVolume(volume)
+    isomitsuba.set_variant(variant)
+    from ..shape import IsoSurfaceStandIn      # after the variant: it defines Mitsuba types
+    with connect(cluster) as client:
+        session = Session(client, bricks, volume=volume, level=level, memory=memory,
+                          variant=variant, jit_threads=jit_threads)
+        stand_in = _stand_in_type()
+        _SESSION = session
+        mi.register_shape("isosurface", lambda props: stand_in(props))
+        try:
+            loaded = mi.load_file(str(scene), **{k: str(v) for k, v in params.items()})
+        finally:
+            mi.register_shape("isosurface", lambda props: IsoSurfaceStandIn(props))
+            _SESSION = None
+        try:
+            name = type(loaded.integrator()).__name__
+            if name not in B.INTEGRATORS:
+                raise ParameterError(
+                    f"{scene}: bricked rendering runs the isodirect and isoaov integrators "
+                    f"(their iso-surface queries are outside symbolic loops); the scene "
+                    f"has {name}")
+            yield loaded, session
+        finally:
+            session.close()
+
+
+def render_bricks(scene, bricks, *, sensor=0, spp=None, seed=0, **kwargs):
+    """Render one sensor of ``scene`` with its iso-surfaces split into ``bricks`` on a
+    cluster (see :func:`bricked_scene` for the other arguments); returns the film's
+    ``mi.Bitmap`` (same channels as ``mi.render``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    with bricked_scene(scene, bricks, **kwargs) as (loaded, _):
+        sensors = loaded.sensors()
+        if not 0 <= sensor < len(sensors):
+            raise ParameterError(f"{scene}: sensor index {sensor} out of range: the scene "
+                                 f"has {len(sensors)} sensor(s)")
+        dr.eval(mi.render(loaded, sensor=sensor, seed=seed, spp=spp or 0))
+        return sensors[sensor].film().bitmap()
