@@ -15,7 +15,8 @@ Subcommands:
 
 ``sweep scene.xml -o 'out/frame_{i}.exr' [-D key=start:stop:step ...] [--orbit N]
 [--cluster SPEC] [--force]``
-    Many frames on a Dask cluster: see :mod:`isomitsuba.distributed.commands`.
+    Many frames on a Dask cluster; ``render ... --bricks X,Y,Z [--cluster SPEC]`` renders
+    one frame data-parallel: see :mod:`isomitsuba.distributed.commands`.
 
 ``info VOLUME``
     Dimensions, spacing, value range and a text histogram of a volume file, with
@@ -183,6 +184,11 @@ def _render(args) -> int:
     if args.passes < 1:
         raise CLIError(f"--passes must be at least 1, got {args.passes}")
     params = _parse_defines(args.define, args.spp)
+    if args.bricks is not None or args.cluster is not None:   # data-parallel, on Dask
+        from .distributed.commands import run_render_bricks
+        if args.bricks is None:
+            raise CLIError("--cluster renders with --bricks X,Y,Z (sweeps: isomitsuba sweep)")
+        return run_render_bricks(args, params, out_exr)
 
     import mitsuba as mi
 
@@ -372,6 +378,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=argparse.SUPPRESS)
     render.set_defaults(func=_render)
+    from .distributed.commands import add_render_options, add_sweep   # Dask
+    add_render_options(render)
 
     info = sub.add_parser("info", help="describe a volume file and suggest iso-values",
                           description="Dimensions, spacing, value range, histogram and "
@@ -383,7 +391,6 @@ def _parser() -> argparse.ArgumentParser:
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)
 
-    from .distributed.commands import add_sweep     # distributed rendering (Dask)
     add_sweep(sub, DEFAULT_VARIANT)
     return parser
 

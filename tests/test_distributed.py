@@ -114,3 +114,111 @@ def test04_unreachable_scheduler_is_a_clear_error():
 def test05_bad_cluster_specification():
     with pytest.raises(ClusterError, match=r"invalid cluster 'lokal:2': expected 'local'"):
         sweep(SCENE, "x{i}.exr", ["iso=30"], cluster="lokal:2")
+
+
+# ------------------------------------------------------------------ bricks
+def _camera_rays(scene, res=64):
+    """One ray through each pixel centre of sensor 0."""
+    s = scene.sensors()[0]
+    y, x = np.mgrid[0:res, 0:res]
+    u = mi.Point2f(((x.ravel() + 0.5) / res).astype(np.float32),
+                   ((y.ravel() + 0.5) / res).astype(np.float32))
+    ray, _ = s.sample_ray(0.0, 0.5, u, mi.Point2f(0.5, 0.5))
+    return mi.Ray3f(ray)
+
+
+def _hits_and_images(scene):
+    """(t, n, p) of the first hits of the pixel-centre rays, and the rendered images
+    with and without shadow rays."""
+    from isomitsuba.integrators import bridge
+    ray = _camera_rays(scene)
+    si = bridge.ray_intersect(scene, ray, bridge.isosurfaces(scene))
+    hits = tuple(np.array(v, dtype=np.float64) for v in (si.t, si.n, si.p))
+    images = {}
+    for shadows in (True, False):
+        scene.integrator().shadows = shadows
+        images[shadows] = np.array(mi.render(scene), dtype=np.float64)
+    return hits, images
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """Hits and images of the single-process render (64 x 64)."""
+    isomitsuba.set_variant("llvm_ad_rgb")
+    return _hits_and_images(mi.load_file(str(SCENE), resx=64, resy=64))
+
+
+@pytest.mark.parametrize("layout", [(2, 2, 2), (3, 2, 2)])
+def test06_bricks_composite_exactly(client, reference, layout):
+    from isomitsuba.distributed.composite import bricked_scene
+    with bricked_scene(SCENE, layout, cluster=client, resx=64, resy=64) as (scene, _):
+        (t, n, p), images = _hits_and_images(scene)
+    (t0, n0, p0), images0 = reference
+    hit = np.isfinite(t0)
+    assert hit.sum() > 1000                              # the head fills the frame
+    assert np.array_equal(np.isfinite(t), hit), "hit masks differ"
+    assert np.max(np.abs(t[hit] - t0[hit]) / t0[hit]) <= 1e-6
+    assert np.max(np.abs(n[:, hit] - n0[:, hit])) <= 1e-4
+    assert np.max(np.abs(p[:, hit] - p0[:, hit])) <= 1e-5
+    for shadows in (True, False):
+        assert np.max(np.abs(images[shadows] - images0[shadows])) <= 5e-5, shadows
+    # The shadows change the image, so the distributed shadow pass was tested
+    assert np.max(np.abs(images0[True] - images0[False])) > 0.1
+
+
+def test07_bricks_from_zarr_read_lazily(client, reference, tmp_path):
+    """BrainSmall as a chunked Zarr store, named by the scene: workers read the chunks."""
+    import zarr
+    from isomitsuba.distributed.composite import bricked_scene
+    from isomitsuba.volume import read_volume
+    data = read_volume(BRAIN).data
+    store = tmp_path / "brain.zarr"
+    z = zarr.create_array(str(store), shape=data.shape, chunks=(42, 64, 64), dtype="f4")
+    z[:] = data
+    scene_xml = tmp_path / "brain.xml"
+    scene_xml.write_text(SCENE.read_text().replace('value="brainsmall.den"',
+                                                   f'value="{store}"'))
+    with bricked_scene(scene_xml, (2, 2, 2), cluster=client, resx=64, resy=64) as (scene, _):
+        scene.integrator().shadows = True
+        image = np.array(mi.render(scene), dtype=np.float64)
+    assert np.max(np.abs(image - reference[1][True])) <= 5e-5
+
+
+def test08_bad_brick_layout_is_a_clear_error(client):
+    from isomitsuba.distributed.bricks import BrickLayoutError, layout
+    from isomitsuba.distributed.composite import render_bricks
+    with pytest.raises(BrickLayoutError, match=r"127 cells along X cannot make 200 bricks"):
+        render_bricks(SCENE, (200, 1, 1), cluster=client, resx=8, resy=8)
+    with pytest.raises(BrickLayoutError, match=r"three counts X,Y,Z >= 1"):
+        layout((10, 10, 10), (2, 0, 2))
+    # 127 cells in 3: bricks of 42, 43, 42 cells (the last chunk holds the last node too)
+    assert layout((128, 128, 84), (3, 2, 1)) == ((84,), (64, 64), (42, 43, 43))
+
+
+def test09_isopath_is_refused(client, tmp_path):
+    from isomitsuba.distributed.composite import render_bricks
+    xml = tmp_path / "path.xml"
+    xml.write_text(SCENE.read_text().replace('<integrator type="isodirect">',
+                                             '<integrator type="isopath">')
+                   .replace('<string name="shading" value="$shading"/>', '')
+                   .replace('<boolean name="shadows" value="$shadows"/>', '')
+                   .replace('value="brainsmall.den"', f'value="{BRAIN}"'))
+    with pytest.raises(ValueError, match=r"runs the isodirect and isoaov integrators.*"
+                                         r"IsoPathIntegrator"):
+        render_bricks(xml, (2, 1, 1), cluster=client, resx=8, resy=8)
+
+
+def test10_worker_out_of_memory_is_a_clear_error():
+    """A brick far beyond a worker's memory_limit: the nanny kills the worker, the
+    client gets a ClusterError saying what to do (no retries: allowed-failures 0)."""
+    import dask
+    import dask.array as da
+    from isomitsuba.distributed.composite import render_bricks
+    big = da.random.default_rng(0).random((256, 256, 256), dtype=np.float32,
+                                          chunks=(128, 256, 256))
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        with connect("local:1", memory_limit="300MiB") as small:
+            with pytest.raises(ClusterError, match=r"a worker died while tracing a brick "
+                                                   r"\(out of memory\?.*more bricks"):
+                render_bricks(SCENE, (1, 1, 1), cluster=small, volume=big, iso=0.5,
+                              resx=16, resy=16)

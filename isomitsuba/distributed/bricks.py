@@ -165,6 +165,10 @@ def trace_brick(block, meta, rays, iso, mode):
     surface = _brick_surface(block, meta, iso)
     if surface is None:
         return {"idx": np.zeros(0, np.int64)}
+    # A fresh null shape pointer per pass: the hits report no shape here (the client's
+    # composite gives them its own), and a pointer kept across passes of different
+    # widths was seen resized to an earlier pass's width (Dr.Jit 1.5)
+    surface._shape_ptr = surface._no_shape = dr.zeros(mi.ShapePtr)
     ray = mi.Ray3f(mi.Point3f(rays["o"].T), mi.Vector3f(rays["d"].T), mi.Float(rays["maxt"]),
                    0.0, mi.Color0f())
     pi = surface.ray_intersect_preliminary(ray)
@@ -174,7 +178,7 @@ def trace_brick(block, meta, rays, iso, mode):
         return {"idx": np.flatnonzero(np.array(valid, dtype=bool))}
     si = surface.compute_surface_interaction(ray, pi, active=valid)
     err = surface.hit_error(si, valid)
-    dr.eval(pi, si, err)
+    dr.eval(valid, pi.t, pi.prim_uv, pi.prim_index, si.p, si.n, si.uv, err)
     idx = np.flatnonzero(np.array(valid, dtype=bool))
     # Node index of the cell in the whole grid: the brick's (x, y, z) plus its offset
     nx, ny, _ = surface.volume.shape_xyz

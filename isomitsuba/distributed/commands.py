@@ -17,6 +17,8 @@ import argparse
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import ParameterError
 
 CLUSTER_HELP = ("Dask cluster: 'local' (one worker process per core, the default), "
@@ -70,6 +72,61 @@ def add_sweep(sub, default_variant: str):
                    help=argparse.SUPPRESS)
     p.set_defaults(func=run_sweep)
     return p
+
+
+def add_render_options(render):
+    """``--cluster`` and ``--bricks`` (plus ``--level`` / ``--memory`` for Zarr) on the
+    ``render`` subcommand."""
+    g = render.add_argument_group("distributed (Dask)")
+    g.add_argument("--bricks", metavar="X,Y,Z",
+                   help="split each iso-surface's volume into X x Y x Z bricks traced on "
+                        "the cluster, hits composited here (one sensor, one pass)")
+    g.add_argument("--cluster", default=None, help=CLUSTER_HELP + " (with --bricks)")
+    g.add_argument("--level", type=int, default=None,
+                   help="Zarr / OME-Zarr pyramid level (with --bricks; default 0)")
+    g.add_argument("--memory", default=None, metavar="BYTES",
+                   help="pick the finest Zarr level whose float32 samples fit, e.g. 2GiB")
+
+
+def _bytes(text):
+    if text is None:
+        return None
+    from dask.utils import parse_bytes
+    try:
+        return parse_bytes(text)
+    except (ValueError, TypeError):
+        raise ParameterError(f"--memory expects a size such as 2GiB or 500MB, got "
+                             f"{text!r}") from None
+
+
+def run_render_bricks(args, params: dict, out_exr: Path) -> int:
+    """``render --bricks``: one sensor, composited on this client, written whole."""
+    import time
+
+    from .composite import render_bricks
+    from .sweep import _write_whole
+
+    if args.passes != 1:
+        raise ParameterError("--passes does not combine with --bricks (one pass per frame)")
+    try:
+        sensor = int(args.sensor)
+    except ValueError:
+        raise ParameterError(f"--bricks renders one sensor: -s expects one index, got "
+                             f"{args.sensor!r}") from None
+    t0 = time.perf_counter()
+    bitmap = render_bricks(args.scene, args.bricks, sensor=sensor, cluster=args.cluster,
+                           level=args.level, memory=_bytes(args.memory),
+                           variant=args.variant, **params)
+    seconds = time.perf_counter() - t0
+    image = np.array(bitmap, dtype=np.float32)
+    names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
+    _write_whole({"image": image, "names": names, "format": bitmap.pixel_format().name},
+                 out_exr)
+    print(f"isomitsuba: rendered {args.scene} in {args.bricks} bricks in {seconds:.2f} s "
+          f"(cluster start, brick reads and JIT compilation included)")
+    print(f"isomitsuba: wrote {out_exr} (linear float EXR) and "
+          f"{out_exr.with_suffix('.png')} (sRGB 8-bit preview)")
+    return 0
 
 
 def run_sweep(args) -> int:

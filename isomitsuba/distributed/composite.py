@@ -79,6 +79,7 @@ class Session:
         self.volume, self.level, self.memory = volume, level, memory
         self.variant, self.jit_threads = variant, jit_threads
         self.futures = []                       # kept alive: the blocks on the workers
+        self.error = None                       # what a BrickedSurface raised on loading
 
     def close(self):
         for f in self.futures:
@@ -151,6 +152,8 @@ class BrickedSurface:
         blocks = ghosted.to_delayed()
         token = f"{ghosted.name}-{next(_COUNTER)}-{sorted(shape_params.items())}"
         self._blocks = []
+        self._largest = max(int(np.prod(shape)) for shape in
+                            itertools.product(*ghosted.chunks)) * 4
         for index, offset in offsets.items():
             future = client.compute(blocks[index])
             session.futures.append(future)
@@ -219,7 +222,9 @@ class BrickedSurface:
         try:
             results = client.gather(futures)
         except Exception as e:
-            raise _cluster_error(e) from e
+            # Kept on the session too: mi.render wraps what its integrator raises
+            self.session.error = _cluster_error(e, self._largest)
+            raise self.session.error from e
         finally:
             for f in futures:
                 f.release()
@@ -314,13 +319,16 @@ class BrickedSurface:
                 f"{self.session.bricks_xyz}, shape_xyz={self.shape_xyz}]")
 
 
-def _cluster_error(e):
-    """A clear error for what the cluster reported while tracing bricks."""
+def _cluster_error(e, largest: int):
+    """A clear error for what the cluster reported while tracing bricks (``largest``:
+    float32 bytes of the largest brick)."""
     from distributed import KilledWorker
     if isinstance(e, KilledWorker):
         return ClusterError(
-            f"a worker died while tracing a brick (out of memory? {e}); use more bricks "
-            f"(--bricks), more workers, or workers with a larger memory_limit")
+            f"a worker died while tracing a brick (out of memory? the largest brick holds "
+            f"{largest / 2**20:.0f} MiB of float32 samples, and a worker keeps about twice "
+            f"that per brick); use more bricks (--bricks), more workers, or workers with a "
+            f"larger memory_limit ({str(e).split('. ')[0]})")
     return e
 
 
@@ -334,7 +342,11 @@ def _stand_in_type():
 
         @staticmethod
         def surface_type(props):
-            return BrickedSurface(props, _SESSION)
+            try:
+                return BrickedSurface(props, _SESSION)
+            except Exception as e:      # Mitsuba wraps it in a RuntimeError: keep it
+                _SESSION.error = e
+                raise
     return BrickedStandIn
 
 
@@ -364,6 +376,10 @@ def bricked_scene(scene, bricks, *, cluster=None, volume=None, level=None, memor
         mi.register_shape("isosurface", lambda props: stand_in(props))
         try:
             loaded = mi.load_file(str(scene), **{k: str(v) for k, v in params.items()})
+        except RuntimeError:
+            if session.error is not None:   # raised by a BrickedSurface: as it was
+                raise session.error from None
+            raise
         finally:
             mi.register_shape("isosurface", lambda props: IsoSurfaceStandIn(props))
             _SESSION = None
@@ -386,10 +402,15 @@ def render_bricks(scene, bricks, *, sensor=0, spp=None, seed=0, **kwargs):
     import drjit as dr
     import mitsuba as mi
 
-    with bricked_scene(scene, bricks, **kwargs) as (loaded, _):
+    with bricked_scene(scene, bricks, **kwargs) as (loaded, session):
         sensors = loaded.sensors()
         if not 0 <= sensor < len(sensors):
             raise ParameterError(f"{scene}: sensor index {sensor} out of range: the scene "
                                  f"has {len(sensors)} sensor(s)")
-        dr.eval(mi.render(loaded, sensor=sensor, seed=seed, spp=spp or 0))
+        try:
+            dr.eval(mi.render(loaded, sensor=sensor, seed=seed, spp=spp or 0))
+        except RuntimeError:
+            if session.error is not None:     # what the cluster reported, as it was
+                raise session.error from None
+            raise
         return sensors[sensor].film().bitmap()
