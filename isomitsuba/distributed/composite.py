@@ -49,21 +49,37 @@ class LazyVolume:
         return nx, ny, nz
 
 
-def open_lazy(path, *, level=None, memory=None, spacing=None, **options) -> LazyVolume:
-    """A volume file as a :class:`LazyVolume`: Zarr / OME-Zarr lazily (``level`` or a
-    ``memory`` budget in bytes picks the pyramid level), other formats read here and
-    wrapped (``options``: the reader's, as for :func:`~isomitsuba.volume.read_volume`)."""
+def open_lazy(path, *, level=None, memory=None) -> LazyVolume:
+    """A Zarr / OME-Zarr store as a :class:`LazyVolume` (``level`` or a ``memory``
+    budget in bytes picks the pyramid level; see :mod:`isomitsuba.volume.omezarr`)."""
+    from ..volume import omezarr
+    store = omezarr.open_zarr(path, level=level, memory=memory)
+    return LazyVolume(store.array, store.spacing, store.origin)
+
+
+def _source(props, session, resolve):
+    """The shape's volume: a Zarr store opened lazily (where the session's ``level`` /
+    ``memory`` apply), anything else read here as the shape would read it."""
     import dask.array as da
 
-    from ..volume import format_of, read_volume
-    from ..volume import omezarr as zarr_reader
-    if format_of(path).name in zarr_reader.FORMAT_NAMES:
-        store = zarr_reader.open_zarr(path, level=level, memory=memory)
-        return LazyVolume(store.array, store.spacing if spacing is None else
-                          tuple(np.broadcast_to(np.asarray(spacing, float), 3)), store.origin)
-    if level is not None or memory is not None:
-        raise ParameterError(f"{path}: level / memory apply to Zarr stores only")
-    volume = read_volume(path, spacing=spacing, **options)
+    from ..volume import omezarr
+    from ..volume.params import get, load_volume
+    filename = get(props, "filename")
+    path = None if filename is None else resolve(str(filename))
+    if path is not None and omezarr.is_store(path):
+        refused = [k for k in ("dims", "dtype", "byteorder", "channel", "nan", "cap")
+                   if get(props, k) is not None]
+        if refused:
+            raise ParameterError(f"{path}: {', '.join(refused)} do not apply to a Zarr "
+                                 f"store rendered in bricks")
+        spacing = get(props, "spacing")
+        lazy = open_lazy(path, level=session.level, memory=session.memory)
+        if spacing is not None:
+            lazy.spacing = tuple(np.broadcast_to(np.asarray(spacing, float).ravel(), 3))
+        return lazy
+    if session.level is not None or session.memory is not None:
+        raise ParameterError("level / memory apply to Zarr stores only")
+    volume = load_volume(props)
     return LazyVolume(da.from_array(volume.data, chunks=volume.data.shape), volume.spacing,
                       volume.origin, volume.to_object)
 
@@ -110,24 +126,13 @@ class BrickedSurface:
 
         from ..cell import METHODS
         from ..data import resolve_data_file
-        from ..shape import _check_unknown, _get
+        from ..shape import _check_unknown
+        from ..volume.params import get as _get
         _check_unknown(props)
         self.session = session
-        spacing = _get(props, "spacing")
-        spacing = None if spacing is None else np.array(spacing, dtype=np.float64).ravel()
-        filename, data = _get(props, "filename"), _get(props, "data")
-        if session.volume is not None:
-            source = session.volume
-        elif filename is not None:
-            reader = {k: _get(props, k) for k in ("channel",) if _get(props, k) is not None}
-            source = open_lazy(resolve_data_file(str(filename)), level=session.level,
-                               memory=session.memory, spacing=spacing, **reader)
-        elif data is not None:
-            import dask.array as da
-            arr = np.array(data, dtype=np.float32)
-            source = LazyVolume(da.from_array(arr, chunks=arr.shape))
-        else:
-            raise ParameterError('isosurface: give exactly one of "filename" and "data"')
+        source = session.volume
+        if source is None:
+            source = _source(props, session, resolve_data_file)
         if source.array.ndim != 3:
             raise ParameterError(f"volume must be 3-D (Z, Y, X), got shape "
                                  f"{source.array.shape}")

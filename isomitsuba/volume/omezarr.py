@@ -191,9 +191,9 @@ def open_zarr(path: str | os.PathLike, *, level=None, memory=None) -> ZarrSource
     return ZarrSource(path, levels, chosen, array)
 
 
-def read_zarr(path: str | os.PathLike, *, level=None, memory=None, spacing=None,
-              origin=None) -> Volume:
-    """Read one level of a Zarr / OME-Zarr store into a :class:`Volume`."""
+def read_zarr(path: str | os.PathLike, *, level=None, memory=None, nan=None) -> Volume:
+    """Read one level of a Zarr / OME-Zarr store into a :class:`Volume` (``nan``: the
+    value of NaN / inf samples, as for every reader; default: refused)."""
     source = open_zarr(path, level=level, memory=memory)
     count = int(np.prod(source.array.shape))
     if count > MAX_SAMPLES:
@@ -202,8 +202,7 @@ def read_zarr(path: str | os.PathLike, *, level=None, memory=None, spacing=None,
             f"{MAX_SAMPLES} for one process: choose a coarser level (level= or memory=) "
             f"or render it distributed (isomitsuba render --bricks)")
     try:
-        return Volume(np.asarray(source.array.compute()),
-                      spacing=source.spacing if spacing is None else spacing,
-                      origin=source.origin if origin is None else origin)
+        return Volume(np.asarray(source.array.compute()), spacing=source.spacing,
+                      origin=source.origin, nan=nan)
     except VolumeDataError as e:
         raise VolumeDataError(f"{path}: {e}") from e

@@ -12,7 +12,7 @@ How :func:`read_volume` chooses:
 3. otherwise the first bytes decide (magic numbers: ``\\x93NUMPY``, ``NRRD``, ``VOL``,
    NIfTI's ``sizeof_hdr`` 348/540 with its magic, ``DICM`` at byte 128, a ``.den``
    header whose ``map_length`` matches the file size), or explicit raw options
-   (``shape_xyz`` and ``dtype``) make it a raw file.
+   (``dims`` and ``dtype``) make it a raw file.
 
 Readers of NRRD, NIfTI and DICOM need optional libraries (extras ``nrrd``, ``nifti``,
 ``dicom``); they are imported only when such a file is read, and a missing one raises
@@ -80,7 +80,7 @@ FORMATS: tuple[Format, ...] = (
     Format("DICOM", read_dicom, (".dcm", ".dicom", ".ima"), lambda h, n: sniff_dicom(h),
            extra="dicom"),
     Format("VolPack .den", read_den, (".den",), _sniff_den),
-    Format("raw", read_raw, (".raw",), None, options=("shape_xyz", "dtype", "byteorder")),
+    Format("raw", read_raw, (".raw",), None, options=("dims", "dtype", "byteorder")),
     # Stores are folders: recognised by their metadata files (omezarr.is_store)
     Format("Zarr", read_zarr, (".zarr",), None, options=("level", "memory"), extra="dask"),
 )
@@ -92,8 +92,9 @@ RAW = _BY_NAME["raw"]
 #: Extension -> reader, for every extension some format claims.
 READERS: dict[str, Callable[..., Volume]] = {
     ext: f.reader for f in FORMATS for ext in f.extensions}
-#: Every option :func:`read_volume` knows. ``spacing`` / ``origin`` apply to all formats.
-OPTIONS = ("spacing", "origin") + tuple(sorted({o for f in FORMATS for o in f.options}))
+#: Every option :func:`read_volume` knows. ``spacing``, ``origin``, ``nan`` apply to all
+#: formats (every reader takes ``nan``: the value of NaN / inf samples).
+OPTIONS = ("spacing", "origin", "nan") + tuple(sorted({o for f in FORMATS for o in f.options}))
 
 
 def _by_extension(path: Path) -> Format | None:
@@ -129,14 +130,14 @@ def format_of(path: str | os.PathLike, options=()) -> Format:
     if fmt is not None:
         return fmt
     fmt = _by_content(path) if path.is_file() else None
-    if fmt is None and {"shape_xyz", "dtype"} <= set(options):
+    if fmt is None and {"dims", "dtype"} <= set(options):
         return RAW
     if fmt is None:
         ext = path.suffix.lower()
         raise VolumeFormatError(
             f"{path}: unknown volume file extension {repr(ext) if ext else '(none)'} and "
             f"unrecognised content; supported: {', '.join(sorted(READERS))}, a DICOM "
-            f"folder, or a raw file with shape_xyz= and dtype= given")
+            f"folder, or a raw file with the options dims and dtype given")
     return fmt
 
 
@@ -147,7 +148,9 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
 
     - ``spacing``, ``origin`` (X, Y, Z), any format: replace the file's own (the grid
       axes keep their directions; see :meth:`Volume.with_geometry`);
-    - ``shape_xyz``, ``dtype``, ``byteorder``: raw files (see :mod:`.raw`);
+    - ``nan``, any format: the value NaN and +-inf samples get (``Volume.nan``; their
+      count is ``Volume.nonfinite``), instead of refusing them;
+    - ``dims``, ``dtype``, ``byteorder``: raw files (see :mod:`.raw`);
     - ``channel``: NRRD and NIfTI files with a channel axis;
     - ``level``, ``memory``: Zarr / OME-Zarr stores (pyramid level, or a budget in bytes
       for the finest level that fits; see :mod:`.omezarr`).
@@ -164,6 +167,7 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
             f"{', '.join(OPTIONS)}")
     fmt = format_of(path, options)
     spacing, origin = options.pop("spacing", None), options.pop("origin", None)
+    nan = options.pop("nan", None)
     refused = sorted(set(options) - set(fmt.options))
     if refused:
         users = {o: [f.name for f in FORMATS if o in f.options] for o in refused}
@@ -171,7 +175,7 @@ def read_volume(path: str | os.PathLike, **options) -> Volume:
             f"{path}: option(s) {', '.join(refused)} do not apply to {fmt.name} files ("
             + "; ".join(f"{o}: {', '.join(u)} only" for o, u in users.items()) + ")")
     try:
-        volume = fmt.reader(path, **options)
+        volume = fmt.reader(path, nan=nan, **options)
     except MissingReaderError:
         raise
     except VolumeFormatError as e:
