@@ -194,3 +194,23 @@ def trace_brick(block, meta, rays, iso, mode):
             "uv": np.array(si.uv, dtype=np.float32).T[idx],
             "err": np.array(err, dtype=np.float32)[idx],
             "prim": (x + gx * (y + gy * z)).astype(np.uint32)}
+
+
+def held() -> dict:
+    """What this worker holds of the bricks (run it with ``client.run``): bricks built,
+    bytes of their samples in numpy (the Dask blocks), bytes of their Dr.Jit grid
+    buffers, and the process's peak resident memory."""
+    import resource
+
+    import drjit as dr
+    surfaces = [v[0] for k, v in worker.CACHE.items() if k[0] == "brick" and v[0] is not None]
+    device = 0
+    for s in surfaces:
+        grid = s._grid
+        for buf in (grid.values, grid.gradients, getattr(grid, "distance", None)):
+            if buf is not None and dr.width(buf) > 1:
+                device += dr.width(buf) * dr.itemsize_v(buf)
+    return {"bricks": len(surfaces),
+            "samples": sum(s.volume.data.nbytes for s in surfaces),
+            "device": device,
+            "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}

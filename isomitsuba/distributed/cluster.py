@@ -27,6 +27,8 @@ from ..errors import IsoError
 CONNECT_TIMEOUT = 10
 #: Seconds to wait for a LocalCluster's workers to start.
 START_TIMEOUT = 120
+#: How long a LocalCluster's scheduler keeps a task no live worker may run.
+NO_WORKERS_TIMEOUT = "60s"
 SPEC_FORMS = "'local', 'local:N' (N worker processes) or a scheduler address such as " \
              "'tcp://host:8786'"
 
@@ -70,6 +72,7 @@ def connect(cluster=None, *, memory_limit="auto", threads_per_worker=1,
     within ``timeout`` seconds raises :class:`ClusterError` naming the address.
     """
     distributed = _require_distributed()
+    import dask
     if isinstance(cluster, distributed.Client):
         yield cluster
         return
@@ -88,9 +91,13 @@ def connect(cluster=None, *, memory_limit="auto", threads_per_worker=1,
             client.close()
         return
     n_workers = arg or os.cpu_count() or 1
-    local = distributed.LocalCluster(
-        n_workers=n_workers, threads_per_worker=threads_per_worker, processes=True,
-        memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL)
+    # A task pinned to a worker that died (a brick's trace, see bricks.py) fails after
+    # this long instead of waiting for ever (the scheduler runs in this process)
+    with dask.config.set({"distributed.scheduler.no-workers-timeout": NO_WORKERS_TIMEOUT}):
+        local = distributed.LocalCluster(
+            n_workers=n_workers, threads_per_worker=threads_per_worker, processes=True,
+            memory_limit=memory_limit, dashboard_address=None,
+            silence_logs=logging.CRITICAL)
     try:
         client = distributed.Client(local, timeout=timeout)
         try:

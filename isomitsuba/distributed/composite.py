@@ -167,6 +167,10 @@ class BrickedSurface:
                     "shape_xyz": self.shape_xyz, "variant": session.variant,
                     "jit_threads": session.jit_threads}
             self._blocks.append((future, meta))
+        # Read every brick now, where Dask computes it: the passes then trace each brick
+        # on the worker that holds it (see _pass)
+        from distributed import wait
+        wait([block for block, _ in self._blocks])
         iso = _get(props, "iso")
         self.set_iso(0.5 * (lo + hi) if iso is None else iso)
         self._no_shape = dr.zeros(mi.ShapePtr)
@@ -222,8 +226,16 @@ class BrickedSurface:
             return n, lanes, []
         client = self.session.client
         [shared] = client.scatter([rays], broadcast=True, hash=False)   # the one broadcast
-        futures = [client.submit(B.trace_brick, block, meta, shared, self._iso_value, mode,
-                                 pure=False, retries=1) for block, meta in self._blocks]
+        # Each brick is traced where its block lives (and built there once): without the
+        # restriction Dask may move a task, and the block with it, to an idle worker.
+        # A block being recomputed (its worker died) is placed by Dask as it sees fit
+        holders = client.who_has([block for block, _ in self._blocks])
+        futures = []
+        for block, meta in self._blocks:
+            where = sorted(holders.get(block.key, ()))[:1] or None   # one, the same each pass
+            futures.append(client.submit(
+                B.trace_brick, block, meta, shared, self._iso_value, mode, pure=False,
+                retries=1, workers=where, allow_other_workers=False if where else None))
         try:
             results = client.gather(futures)
         except Exception as e:
