@@ -12,8 +12,8 @@ workers, and print what docs/distributed.md reports (times, bytes held per worke
    volume's size; for fewer workers large enough for their share), spilling and
    pausing off, so the limit is the nanny's kill threshold (95 %); the volume is split
    into ``--bricks`` bricks read where they are computed; the frame is rendered twice
-   (the first includes building the bricks and compiling the kernels; the
-   second is the steady per-frame cost), with shadows.
+   (the bricks are read and built when the scene loads; the first frame includes
+   compiling the kernels, the second is the steady per-frame cost), with shadows.
 3. Printed: the machine (cores, memory, load), each run's times, and per worker: bricks,
    bytes of samples (numpy) and of Dr.Jit buffers, peak resident memory. The images of
    all runs must agree (max difference printed); the last image is written as EXR/PNG.
@@ -66,8 +66,8 @@ SCENE = """<scene version="3.0.0">
 
 
 def gyroid_block(block_info=None, size=640, periods=3.0):
-    """One chunk of the field: a gyroid (level 0) inside a ball of radius 0.95, in
-    [-1, 1]^3; outside the ball the field is -2 (no surface)."""
+    """One chunk of the field: a gyroid (level 0) capped by a ball of radius 0.95, in
+    [-1, 1]^3: min(gyroid, 8 (0.95 - r)), continuous, so the cap is smooth too."""
     (z0, z1), (y0, y1), (x0, x1) = block_info[None]["array-location"]
     to = lambda a, b: (np.arange(a, b, dtype=np.float32) * (2.0 / (size - 1)) - 1.0)  # noqa
     z, y, x = to(z0, z1)[:, None, None], to(y0, y1)[None, :, None], to(x0, x1)[None, None, :]
@@ -75,7 +75,7 @@ def gyroid_block(block_info=None, size=640, periods=3.0):
     g = (np.sin(k * x) * np.cos(k * y) + np.sin(k * y) * np.cos(k * z)
          + np.sin(k * z) * np.cos(k * x))
     r = np.sqrt(x * x + y * y + z * z)
-    return np.where(r < 0.95, g, np.float32(-2.0)).astype(np.float32)
+    return np.minimum(g, np.float32(8.0) * (np.float32(0.95) - r)).astype(np.float32)
 
 
 def write_store(path: Path, size: int, chunk: int):
@@ -121,8 +121,8 @@ def run(n, limit, scene_xml, bricks, cores):
         t1 = time.perf_counter()
         with bricked_scene(scene_xml, bricks, cluster=client, jit_threads=threads) \
                 as (scene, _):
-            times["scene load (value range, bricks read on the workers)"] = time.perf_counter() - t1
-            for label in ("first frame (bricks built, kernels compiled)",
+            times["scene load (value range; bricks read, built)"] = time.perf_counter() - t1
+            for label in ("first frame (kernels compiled or loaded from cache)",
                           "second frame (bricks and kernels reused)"):
                 t2 = time.perf_counter()
                 image = np.array(mi.render(scene), dtype=np.float32)
@@ -164,9 +164,9 @@ def main(argv=None) -> int:
 
     images = {}
     for n in (int(v) for v in args.workers.split(",")):
-        # 4 workers: below the volume's size; fewer: room for their share (each brick's
-        # samples are held twice, numpy + Dr.Jit) plus ~0.35 GiB for Python + Mitsuba
-        limit = args.limit4 * GiB if n >= 4 else 2.2 * nbytes / n + 0.45 * GiB
+        # 4 workers: below the volume's size; fewer: room for their share (held once, in
+        # Dr.Jit, after a build that needs ~3x a brick) plus ~0.35 GiB for Python + Mitsuba
+        limit = args.limit4 * GiB if n >= 4 else 1.6 * nbytes / n + 0.5 * GiB
         print(f"\n== {n} worker(s), memory_limit {limit / GiB:.2f} GiB each "
               f"({'below' if limit < nbytes else 'above'} the volume's "
               f"{nbytes / GiB:.2f} GiB)")
@@ -175,8 +175,8 @@ def main(argv=None) -> int:
         for label, t in times.items():
             print(f"   {label:<52s} {t:7.2f} s")
         for addr, h in sorted(holdings.items()):
-            print(f"   worker {addr}: {h['bricks']} bricks, samples {h['samples'] / 2**20:.0f}"
-                  f" MiB (numpy) + {h['device'] / 2**20:.0f} MiB (Dr.Jit), peak RSS "
+            print(f"   worker {addr}: {h['bricks']} bricks, {h['samples'] / 2**20:.0f} MiB of "
+                  f"float32 samples, {h['device'] / 2**20:.0f} MiB of Dr.Jit buffers, peak RSS "
                   f"{h['peak_rss'] / 2**20:.0f} MiB ({h['peak_rss'] / limit:.0%} of the limit)")
         images[n] = image
     first = next(iter(images.values()))

@@ -218,7 +218,33 @@ def test10_worker_out_of_memory_is_a_clear_error():
                                           chunks=(128, 256, 256))
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         with connect("local:1", memory_limit="300MiB") as small:
-            with pytest.raises(ClusterError, match=r"a worker died while tracing a brick "
-                                                   r"\(out of memory\?.*more bricks"):
+            with pytest.raises(ClusterError, match=r"a worker died while building or tracing "
+                                                   r"a brick \(out of memory\?.*more bricks"):
                 render_bricks(SCENE, (1, 1, 1), cluster=small, volume=big, iso=0.5,
                               resx=16, resy=16)
+
+
+def test11_cli_render_bricks(tmp_path):
+    """`isomitsuba render --bricks` end to end (its own LocalCluster of 1 worker); a bad
+    layout exits 2 with one line and writes nothing."""
+    import subprocess
+    import sys
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "isomitsuba.cli", "render", str(SCENE),
+                               *args, "-D", "resx=32", "-D", "resy=32"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=240)
+    out = tmp_path / "b.exr"
+    r = cli("-o", str(out), "--bricks", "2,1,1", "--cluster", "local:1")
+    assert r.returncode == 0, r.stderr
+    assert out.is_file() and out.with_suffix(".png").is_file()
+    isomitsuba.set_variant("llvm_ad_rgb")
+    ref = np.array(mi.render(mi.load_file(str(SCENE), resx=32, resy=32)), dtype=np.float32)
+    assert np.max(np.abs(_exr(out) - ref)) <= 5e-5
+    bad = tmp_path / "bad.exr"
+    r = cli("-o", str(bad), "--bricks", "2,200,1", "--cluster", "local:1")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "isomitsuba: error: bricks 2,200,1 do not divide the volume: 127 cells along Y "
+        "cannot make 200 bricks of at least one cell (at most 127)"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.exr", "b.png"]

@@ -3,9 +3,9 @@ first hits composited on the client (sort-last, exact for an opaque first hit).
 
 Layout. Along each tensor axis the ``n - 1`` cells are split into ``b`` runs of
 ``round(k (n - 1) / b)`` cells; brick ``k`` holds the nodes from the first of its cells
-to one past its last (a one-sample ghost layer on the high side, made with
-``dask.array.overlap``), so every cell lies wholly in exactly one brick and the bricks
-meet on shared node planes. Brick ``(i, j, k)`` (point order X, Y, Z) is an
+to one past its last (a one-sample ghost layer on the high side: a slice of the source,
+see :func:`split`), so every cell lies wholly in exactly one brick and the bricks meet
+on shared node planes. Brick ``(i, j, k)`` (point order X, Y, Z) is an
 :class:`~isomitsuba.shape.IsoSurface` of its samples placed by the whole volume's grid
 -> world transform times a translation by its first node, so that a brick's hit is the
 hit the whole grid gives in that cell, to float rounding.
@@ -27,24 +27,22 @@ frame for ``scenes/brain.xml`` (primary hits, one shadow pass per emitter). The 
 evaluate their rays, so they work where the integrator calls them outside symbolic
 loops: ``isodirect`` and ``isoaov``; ``isopath`` is refused.
 
-Workers keep each brick's IsoSurface (:mod:`.worker`) while its block is alive; a new
-iso-value is set with :meth:`IsoSurface.set_iso` (no recompilation). Nothing here
-schedules, sends or retries by itself.
+Each brick is read and built once, where Dask places its read (:func:`build_brick`);
+the worker keeps its IsoSurface (:mod:`.worker`; the samples only in its Dr.Jit
+buffers) and every pass runs on that worker; a new iso-value is set with
+:meth:`IsoSurface.set_iso` (no recompilation). Nothing here schedules, sends or retries
+by itself.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import ParameterError
-from ..volume import Volume
 from . import worker
 
-#: Bricks a worker keeps built (least recently used dropped first).
-BRICKS_KEPT = 64
 #: Shape parameters passed on to every brick (the rest place or load the volume).
 SHAPE_KEYS = ("method", "normals", "traversal", "brick", "depth", "factors", "step",
               "iterations", "eps")
@@ -86,27 +84,37 @@ def layout(shape_xyz, bricks_xyz) -> tuple[tuple[int, ...], ...]:
     return tuple(chunks[::-1])
 
 
-def split(array, bricks_xyz):
-    """The (Z, Y, X) dask array as overlapping bricks: a dask array whose blocks are the
-    bricks (ghost layer included) and each block's first node, in point order."""
-    import dask.array as da
+def split(array, bricks_xyz) -> dict:
+    """The (Z, Y, X) dask array's bricks: ``{(i, j, k) tensor block index: (first node
+    (x, y, z), brick as a one-chunk dask array, ghost layer included)}``.
 
+    Each brick is a slice of the source, so reading it reads only the source chunks it
+    touches (Dask fuses the slice into a Zarr read). ``dask.array.overlap`` would give
+    the same blocks, but computes each neighbouring block whole to cut its ghost plane:
+    a worker then holds several bricks' samples at once while reading."""
     nz, ny, nx = array.shape
     chunks = layout((nx, ny, nz), bricks_xyz)
-    ghosted = da.overlap.overlap(array.rechunk(chunks), depth={0: (0, 1), 1: (0, 1),
-                                                                2: (0, 1)},
-                                 boundary="none")
-    starts = [np.concatenate([[0], np.cumsum(c)[:-1]]) for c in chunks]   # (Z, Y, X)
-    offsets = {(i, j, k): (int(starts[2][k]), int(starts[1][j]), int(starts[0][i]))
-               for i in range(len(chunks[0])) for j in range(len(chunks[1]))
-               for k in range(len(chunks[2]))}
-    return ghosted, offsets
+    starts = [np.concatenate([[0], np.cumsum(c)[:-1]]).astype(int) for c in chunks]
+    bricks = {}
+    for i, j, k in np.ndindex(*(len(c) for c in chunks)):
+        lo = (starts[0][i], starts[1][j], starts[2][k])
+        hi = tuple(min(a + c + 1, n) for a, c, n in
+                   zip(lo, (chunks[0][i], chunks[1][j], chunks[2][k]), array.shape))
+        piece = array[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        bricks[(i, j, k)] = ((int(lo[2]), int(lo[1]), int(lo[0])),
+                             piece.rechunk(piece.shape))
+    return bricks
 
 
 # ------------------------------------------------------------------ on a worker
-class AnyIsoVolume(Volume):
-    """A brick's samples: any finite iso-value is accepted (the client checked it against
-    the whole volume's range; a brick may hold only part of it)."""
+@dataclass(frozen=True)
+class BrickSamples:
+    """What a built brick's IsoSurface keeps of its samples: their shape and range only
+    (the samples themselves live in its Dr.Jit buffers). Any finite iso-value is taken:
+    the client checked it against the whole volume's range."""
+
+    shape_xyz: tuple
+    value_range: tuple
 
     def check_iso(self, iso: float) -> float:
         iso = float(iso)
@@ -115,34 +123,37 @@ class AnyIsoVolume(Volume):
         return iso
 
 
-def _brick_surface(block, meta, iso):
-    """This brick's IsoSurface (built on a cache miss), with ``iso`` set; None for a
-    brick whose samples cannot hold the surface (iso outside [min, max], or constant)."""
+def build_brick(block, meta) -> dict:
+    """Build this brick's IsoSurface into the worker's cache (a Dask task, run where
+    ``block`` was read); returns its sample range and bytes. A constant brick holds no
+    surface and builds nothing. Once built, the block is not needed: Dask frees it, and
+    reads it again only if this task's result is lost with its worker."""
     import mitsuba as mi
 
     worker.ensure_variant(meta["variant"], meta.get("jit_threads"))
     from ..shape import IsoSurface     # after the variant: it defines Mitsuba types
 
+    lo, hi = float(np.min(block)), float(np.max(block))
+
     def build():
-        lo, hi = float(np.min(block)), float(np.max(block))
         if lo == hi:
             return None, (lo, hi)
         m = np.array(meta["grid_to_world"], dtype=np.float64) @ _translate(meta["offset"])
-        props = {"data": block, "iso": 0.5 * (lo + hi),
-                 "to_world": mi.ScalarTransform4d(m), **meta["shape"]}
-        surface = IsoSurface(props)
-        # The client checked iso against the whole volume's range: a brick takes any
-        # iso-value in its own [min, max]. The samples it keeps are the block itself
-        # where that is float32 (the constructor's copy is dropped)
-        surface.volume = AnyIsoVolume(block)
+        surface = IsoSurface({"data": block, "iso": 0.5 * (lo + hi),
+                              "to_world": mi.ScalarTransform4d(m), **meta["shape"]})
+        surface.volume = BrickSamples(surface.volume.shape_xyz, (lo, hi))
         return surface, (lo, hi)
 
-    surface, (lo, hi) = worker.cached("brick", meta["key"], build, BRICKS_KEPT)
-    if surface is None or not lo <= iso <= hi:
-        return None
-    if surface.iso != iso:
-        surface.set_iso(iso)
-    return surface
+    worker.cached("brick", meta["key"], build, keep=None)
+    return {"range": (lo, hi), "bytes": int(block.size) * 4}
+
+
+def release(keys) -> int:
+    """Drop the bricks ``keys`` from this worker's cache (run with ``client.run``)."""
+    gone = [k for k in list(worker.CACHE) if k[0] == "brick" and k[1] in set(keys)]
+    for k in gone:
+        del worker.CACHE[k]
+    return len(gone)
 
 
 def _translate(offset_xyz) -> np.ndarray:
@@ -151,8 +162,9 @@ def _translate(offset_xyz) -> np.ndarray:
     return m
 
 
-def trace_brick(block, meta, rays, iso, mode):
-    """Trace ``rays`` against one brick (a Dask task, run where ``block`` lives).
+def trace_brick(built, meta, rays, iso, mode):
+    """Trace ``rays`` against one brick (a Dask task, pinned to the worker where
+    :func:`build_brick` ran; ``built`` is its result).
 
     ``rays``: dict of numpy arrays ``o``, ``d`` (N, 3) and ``maxt`` (N,), world space.
     ``mode`` ``"hit"``: the hits, as numpy arrays keyed ``idx`` (ray indices), ``t``,
@@ -162,9 +174,15 @@ def trace_brick(block, meta, rays, iso, mode):
     import drjit as dr
     import mitsuba as mi
 
-    surface = _brick_surface(block, meta, iso)
-    if surface is None:
+    key = ("brick", meta["key"])
+    if key not in worker.CACHE:
+        raise RuntimeError(f"brick {meta['offset']} is not built on this worker (it "
+                           f"restarted?): render again")
+    surface, (lo, hi) = worker.CACHE[key]
+    if surface is None or not lo <= iso <= hi:
         return {"idx": np.zeros(0, np.int64)}
+    if surface.iso != iso:
+        surface.set_iso(iso)
     # A fresh null shape pointer per pass: the hits report no shape here (the client's
     # composite gives them its own), and a pointer kept across passes of different
     # widths was seen resized to an earlier pass's width (Dr.Jit 1.5)
@@ -198,8 +216,8 @@ def trace_brick(block, meta, rays, iso, mode):
 
 def held() -> dict:
     """What this worker holds of the bricks (run it with ``client.run``): bricks built,
-    bytes of their samples in numpy (the Dask blocks), bytes of their Dr.Jit grid
-    buffers, and the process's peak resident memory."""
+    float32 bytes of their samples, bytes of their Dr.Jit grid buffers (the samples,
+    plus per-brick empty-space distances), and the process's peak resident memory."""
     import resource
 
     import drjit as dr
@@ -211,6 +229,6 @@ def held() -> dict:
             if buf is not None and dr.width(buf) > 1:
                 device += dr.width(buf) * dr.itemsize_v(buf)
     return {"bricks": len(surfaces),
-            "samples": sum(s.volume.data.nbytes for s in surfaces),
+            "samples": sum(4 * int(np.prod(s.volume.shape_xyz)) for s in surfaces),
             "device": device,
             "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}

@@ -20,6 +20,7 @@ import contextlib
 import logging
 import os
 import re
+import warnings
 
 from ..errors import IsoError
 
@@ -93,7 +94,10 @@ def connect(cluster=None, *, memory_limit="auto", threads_per_worker=1,
     n_workers = arg or os.cpu_count() or 1
     # A task pinned to a worker that died (a brick's trace, see bricks.py) fails after
     # this long instead of waiting for ever (the scheduler runs in this process)
-    with dask.config.set({"distributed.scheduler.no-workers-timeout": NO_WORKERS_TIMEOUT}):
+    # (its HTTP server moves off a busy port 8787 with a warning: no dashboard is used)
+    with dask.config.set({"distributed.scheduler.no-workers-timeout": NO_WORKERS_TIMEOUT}), \
+            warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
         local = distributed.LocalCluster(
             n_workers=n_workers, threads_per_worker=threads_per_worker, processes=True,
             memory_limit=memory_limit, dashboard_address=None,

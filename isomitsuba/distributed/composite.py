@@ -63,12 +63,11 @@ def _source(props, session, resolve):
     import dask.array as da
 
     from ..volume import omezarr
-    from ..volume.params import get, load_volume
+    from ..volume.params import READER_PARAMETERS, get, load_volume
     filename = get(props, "filename")
     path = None if filename is None else resolve(str(filename))
     if path is not None and omezarr.is_store(path):
-        refused = [k for k in ("dims", "dtype", "byteorder", "channel", "nan", "cap")
-                   if get(props, k) is not None]
+        refused = [k for k in READER_PARAMETERS if get(props, k) is not None]
         if refused:
             raise ParameterError(f"{path}: {', '.join(refused)} do not apply to a Zarr "
                                  f"store rendered in bricks")
@@ -94,13 +93,21 @@ class Session:
         self.bricks_xyz = B.parse_bricks(bricks_xyz)
         self.volume, self.level, self.memory = volume, level, memory
         self.variant, self.jit_threads = variant, jit_threads
-        self.futures = []                       # kept alive: the blocks on the workers
+        self.futures = []                       # kept alive: the built bricks' results
+        self.keys = []                          # the bricks' cache keys on the workers
         self.error = None                       # what a BrickedSurface raised on loading
 
     def close(self):
+        """Release the bricks: their results, and what the workers keep of them."""
         for f in self.futures:
             f.release()
         self.futures.clear()
+        if self.keys:
+            try:
+                self.client.run(B.release, list(self.keys))
+            except Exception:           # a worker gone: its cache went with it
+                pass
+            self.keys.clear()
 
 
 def _world_matrix(to_world) -> np.ndarray:
@@ -153,24 +160,29 @@ class BrickedSurface:
         lo, hi = (float(v) for v in client.compute(
             [source.array.min(), source.array.max()], sync=True))
         self._range = (lo, hi)
-        ghosted, offsets = B.split(source.array, session.bricks_xyz)
-        blocks = ghosted.to_delayed()
-        token = f"{ghosted.name}-{next(_COUNTER)}-{sorted(shape_params.items())}"
-        self._blocks = []
-        self._largest = max(int(np.prod(shape)) for shape in
-                            itertools.product(*ghosted.chunks)) * 4
-        for index, offset in offsets.items():
-            future = client.compute(blocks[index])
-            session.futures.append(future)
-            meta = {"key": f"{token}-{index}", "offset": offset, "shape": shape_params,
-                    "grid_to_world": self.grid_to_world.tolist(),
-                    "shape_xyz": self.shape_xyz, "variant": session.variant,
-                    "jit_threads": session.jit_threads}
-            self._blocks.append((future, meta))
-        # Read every brick now, where Dask computes it: the passes then trace each brick
-        # on the worker that holds it (see _pass)
+        bricks = B.split(source.array, session.bricks_xyz)
+        token = f"{source.array.name}-{next(_COUNTER)}-{sorted(shape_params.items())}"
+        metas = [{"key": f"{token}-{index}", "offset": offset, "shape": shape_params,
+                  "grid_to_world": self.grid_to_world.tolist(),
+                  "shape_xyz": self.shape_xyz, "variant": session.variant,
+                  "jit_threads": session.jit_threads}
+                 for index, (offset, _) in bricks.items()]
+        self._largest = max(piece.nbytes // piece.dtype.itemsize
+                            for _, piece in bricks.values()) * 4
+        # Read and build every brick now, where Dask places each read (one graph: a
+        # block is freed once built); the passes then trace each brick on its worker
+        import dask
         from distributed import wait
-        wait([block for block, _ in self._blocks])
+        built = client.compute([dask.delayed(B.build_brick)(piece.to_delayed().item(), meta)
+                                for (_, piece), meta in zip(bricks.values(), metas)])
+        session.futures.extend(built)
+        session.keys.extend(m["key"] for m in metas)
+        wait(built)
+        for f in built:
+            if f.status == "error":
+                self.session.error = _cluster_error(f.exception(), self._largest)
+                raise self.session.error
+        self._blocks = list(zip(built, metas))
         iso = _get(props, "iso")
         self.set_iso(0.5 * (lo + hi) if iso is None else iso)
         self._no_shape = dr.zeros(mi.ShapePtr)
@@ -226,15 +238,15 @@ class BrickedSurface:
             return n, lanes, []
         client = self.session.client
         [shared] = client.scatter([rays], broadcast=True, hash=False)   # the one broadcast
-        # Each brick is traced where its block lives (and built there once): without the
-        # restriction Dask may move a task, and the block with it, to an idle worker.
-        # A block being recomputed (its worker died) is placed by Dask as it sees fit
-        holders = client.who_has([block for block, _ in self._blocks])
+        # Each brick is traced where it was built: without the restriction Dask may move
+        # a task to an idle worker, which lacks the brick. A brick being rebuilt (its
+        # worker died) is placed by Dask as it sees fit
+        holders = client.who_has([built for built, _ in self._blocks])
         futures = []
-        for block, meta in self._blocks:
-            where = sorted(holders.get(block.key, ()))[:1] or None   # one, the same each pass
+        for built, meta in self._blocks:
+            where = sorted(holders.get(built.key, ()))[:1] or None   # one, the same each pass
             futures.append(client.submit(
-                B.trace_brick, block, meta, shared, self._iso_value, mode, pure=False,
+                B.trace_brick, built, meta, shared, self._iso_value, mode, pure=False,
                 retries=1, workers=where, allow_other_workers=False if where else None))
         try:
             results = client.gather(futures)
@@ -340,11 +352,13 @@ def _cluster_error(e, largest: int):
     """A clear error for what the cluster reported while tracing bricks (``largest``:
     float32 bytes of the largest brick)."""
     from distributed import KilledWorker
-    if isinstance(e, KilledWorker):
+    from distributed.client import FutureCancelledError
+    if isinstance(e, (KilledWorker, FutureCancelledError)):
         return ClusterError(
-            f"a worker died while tracing a brick (out of memory? the largest brick holds "
-            f"{largest / 2**20:.0f} MiB of float32 samples, and a worker keeps about twice "
-            f"that per brick); use more bricks (--bricks), more workers, or workers with a "
+            f"a worker died while building or tracing a brick (out of memory? the largest "
+            f"brick holds "
+            f"{largest / 2**20:.0f} MiB of float32 samples, and a worker needs about three "
+            f"times that while building it); use more bricks (--bricks), more workers, or workers with a "
             f"larger memory_limit ({str(e).split('. ')[0]})")
     return e
 

@@ -34,7 +34,7 @@ def ensure_variant(variant: str, jit_threads: int | None = None):
 
 def cached(kind: str, key, build, keep: int):
     """``CACHE[key]``, built by ``build()`` on a miss; at most ``keep`` objects of
-    ``kind`` are kept (the least recently used go first)."""
+    ``kind`` are kept (the least recently used go first; None: all)."""
     key = (kind, key)
     if key in CACHE:
         CACHE.move_to_end(key)
@@ -43,7 +43,7 @@ def cached(kind: str, key, build, keep: int):
     BUILDS[kind] = BUILDS.get(kind, 0) + 1
     CACHE[key] = value
     mine = [k for k in CACHE if k[0] == kind]
-    for old in mine[:max(0, len(mine) - keep)]:
+    for old in mine[:max(0, len(mine) - keep)] if keep is not None else ():
         del CACHE[old]
     return value
 
