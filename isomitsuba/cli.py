@@ -55,6 +55,7 @@ DEFAULT_VARIANT = "llvm_ad_rgb"
 EXIT_USAGE = 2
 HIST_BINS = 16        # bins of the printed histogram
 BAR_WIDTH = 40        # characters of the longest histogram bar
+SHOW_SUGGESTIONS = 15  # suggested iso-values printed at most (label maps have more)
 
 
 class CLIError(ValueError):
@@ -183,7 +184,7 @@ def _write(bitmap, out_exr: Path, out_png: Path):
 
 
 # Reader options: CLI flag name = read_volume / isosurface parameter name
-READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "nan", "cap")
+READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "origin", "nan", "cap")
 # Options of `render VOLUME` that an XML scene sets itself
 VOLUME_FLAGS = ("iso", "view", "size", "save_scene", "integrator", "method", "normals",
                 "traversal") + READER_FLAGS
@@ -389,8 +390,12 @@ def _info(args) -> int:
     print(f"  suggested iso-values (the first is what `render VOLUME` uses without --iso; "
           f"thresholds of a {OTSU_BINS}-bin histogram, moved midway between the samples "
           f"around them):")
-    for s in suggest(data):
+    suggestions = suggest(data)
+    for s in suggestions[:SHOW_SUGGESTIONS]:
         print(f"    {s.value:<10.6g} {s.how}")
+    if len(suggestions) > SHOW_SUGGESTIONS:
+        print(f"    ... and {len(suggestions) - SHOW_SUGGESTIONS} more midpoints between "
+              f"levels, up to {suggestions[-1].value:g}")
     print(f"  These are statistics of the values, not of the anatomy: check by rendering, "
           f"e.g. {PROG} render {path} --iso VALUE -o out.exr")
     return 0
@@ -425,6 +430,8 @@ def _add_reader_options(parser) -> None:
     group.add_argument("--spacing", metavar="S|X,Y,Z",
                        help="node spacing, replacing the file's (the axes keep their "
                             "directions)")
+    group.add_argument("--origin", metavar="X,Y,Z",
+                       help="position of node (0, 0, 0), replacing the file's")
     group.add_argument("--nan", type=float, metavar="VALUE",
                        help="read NaN / inf samples as VALUE (e.g. the background); "
                             "default: refused")

@@ -43,9 +43,13 @@ import numpy as np
 from ..errors import ParameterError
 from . import worker
 
-#: Shape parameters passed on to every brick (the rest place or load the volume).
-SHAPE_KEYS = ("method", "normals", "traversal", "brick", "depth", "factors", "step",
-              "iterations", "eps")
+
+
+def shape_keys() -> tuple:
+    """The shape parameters passed on to every brick: method, normals, traversal and
+    their sub-parameters (the rest place or load the volume)."""
+    from ..shape_props import METHOD_PARAMETERS, TRAVERSAL_PARAMETERS
+    return ("method", "normals", "traversal") + METHOD_PARAMETERS + TRAVERSAL_PARAMETERS
 #: Integrators whose iso-surface queries run outside symbolic loops (see module doc).
 INTEGRATORS = ("IsoDirectIntegrator", "IsoAOVIntegrator")
 
@@ -128,8 +132,6 @@ def build_brick(block, meta) -> dict:
     ``block`` was read); returns its sample range and bytes. A constant brick holds no
     surface and builds nothing. Once built, the block is not needed: Dask frees it, and
     reads it again only if this task's result is lost with its worker."""
-    import mitsuba as mi
-
     worker.ensure_variant(meta["variant"], meta.get("jit_threads"))
     from ..shape import IsoSurface     # after the variant: it defines Mitsuba types
 
@@ -139,8 +141,8 @@ def build_brick(block, meta) -> dict:
         if lo == hi:
             return None, (lo, hi)
         m = np.array(meta["grid_to_world"], dtype=np.float64) @ _translate(meta["offset"])
-        surface = IsoSurface({"data": block, "iso": 0.5 * (lo + hi),
-                              "to_world": mi.ScalarTransform4d(m), **meta["shape"]})
+        surface = IsoSurface.from_props({"data": block, "iso": 0.5 * (lo + hi),
+                                         "to_world": m, **meta["shape"]})
         surface.volume = BrickSamples(surface.volume.shape_xyz, (lo, hi))
         return surface, (lo, hi)
 
@@ -224,9 +226,8 @@ def held() -> dict:
     surfaces = [v[0] for k, v in worker.CACHE.items() if k[0] == "brick" and v[0] is not None]
     device = 0
     for s in surfaces:
-        grid = s._grid
-        for buf in (grid.values, grid.gradients, getattr(grid, "distance", None)):
-            if buf is not None and dr.width(buf) > 1:
+        for buf in vars(s._grid).values():      # the grid store's Dr.Jit buffers
+            if dr.is_array_v(buf) and dr.width(buf) > 1:
                 device += dr.width(buf) * dr.itemsize_v(buf)
     return {"bricks": len(surfaces),
             "samples": sum(4 * int(np.prod(s.volume.shape_xyz)) for s in surfaces),

@@ -110,13 +110,6 @@ class Session:
             self.keys.clear()
 
 
-def _world_matrix(to_world) -> np.ndarray:
-    """The shape's to_world as a float64 4x4 (as IsoSurface reads it)."""
-    if to_world is None:
-        return np.eye(4)
-    return np.array(to_world.matrix, dtype=np.float64).reshape(4, 4)
-
-
 class BrickedSurface:
     """An iso-surface whose rays are traced by bricks on the cluster (module doc).
 
@@ -133,9 +126,9 @@ class BrickedSurface:
 
         from ..cell import METHODS
         from ..data import resolve_data_file
-        from ..shape import _check_unknown
+        from ..shape_props import check_unknown, to_world_matrix
         from ..volume.params import get as _get
-        _check_unknown(props)
+        check_unknown(props)
         self.session = session
         source = session.volume
         if source is None:
@@ -148,10 +141,10 @@ class BrickedSurface:
         if self.method not in METHODS:
             raise ParameterError(f'Invalid method "{self.method}", must be one of: '
                                  f'{", ".join(METHODS)}')
-        shape_params = {k: _get(props, k) for k in B.SHAPE_KEYS if _get(props, k) is not None}
+        shape_params = {k: _get(props, k) for k in B.shape_keys() if _get(props, k) is not None}
 
         # ---- Placement: grid -> world of the whole volume; each brick adds its offset
-        self.grid_to_world = _world_matrix(_get(props, "to_world")) @ source.grid_to_object()
+        self.grid_to_world = to_world_matrix(_get(props, "to_world")) @ source.grid_to_object()
         stretch = float(np.linalg.norm(self.grid_to_world[:3, :3], 2))
         self.spawn_floor = METHODS[self.method].spawn_floor * stretch
 
@@ -366,18 +359,23 @@ def _cluster_error(e, largest: int):
 # ------------------------------------------------------------------ loading
 def _stand_in_type():
     """IsoSurfaceStandIn for the current variant, placing a BrickedSurface."""
-    from ..shape import IsoSurfaceStandIn
+    from ..integrators.standin import IsoSurfaceStandIn
 
-    class BrickedStandIn(IsoSurfaceStandIn):
-        """A native stand-in whose iso-surface is traced by bricks (module doc)."""
+    class Bricked:
+        """Makes the BrickedSurface of the session being loaded."""
 
         @staticmethod
-        def surface_type(props):
+        def from_props(props):
             try:
                 return BrickedSurface(props, _SESSION)
             except Exception as e:      # Mitsuba wraps it in a RuntimeError: keep it
                 _SESSION.error = e
                 raise
+
+    class BrickedStandIn(IsoSurfaceStandIn):
+        """A native stand-in whose iso-surface is traced by bricks (module doc)."""
+
+        surface_type = Bricked
     return BrickedStandIn
 
 
@@ -398,7 +396,7 @@ def bricked_scene(scene, bricks, *, cluster=None, volume=None, level=None, memor
     if volume is not None and not isinstance(volume, LazyVolume):
         volume = LazyVolume(volume)
     isomitsuba.set_variant(variant)
-    from ..shape import IsoSurfaceStandIn      # after the variant: it defines Mitsuba types
+    from ..integrators.standin import IsoSurfaceStandIn   # after the variant (Mitsuba types)
     with connect(cluster) as client:
         session = Session(client, bricks, volume=volume, level=level, memory=memory,
                           variant=variant, jit_threads=jit_threads)
