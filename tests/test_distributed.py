@@ -248,3 +248,28 @@ def test11_cli_render_bricks(tmp_path):
         "isomitsuba: error: bricks 2,200,1 do not divide the volume: 127 cells along Y "
         "cannot make 200 bricks of at least one cell (at most 127)"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.exr", "b.png"]
+
+
+def test12_bricks_isoaov(client, tmp_path):
+    """isoaov's depth, normal and cell channels from bricks equal the single process's."""
+    from isomitsuba.distributed.composite import bricked_scene
+    xml = tmp_path / "aov.xml"
+    xml.write_text(SCENE.read_text()
+                   .replace('<integrator type="isodirect">',
+                            '<integrator type="isoaov"><string name="aovs" '
+                            'value="dd:depth,nn:normal,cc:cell"/>'
+                            '<integrator type="isodirect">')
+                   .replace('</integrator>', '</integrator></integrator>', 1)
+                   .replace('value="brainsmall.den"', f'value="{BRAIN}"'))
+    isomitsuba.set_variant("llvm_ad_rgb")
+    ref = np.array(mi.render(mi.load_file(str(xml), resx=32, resy=32)), dtype=np.float64)
+    with bricked_scene(xml, (2, 2, 1), cluster=client, resx=32, resy=32) as (scene, _):
+        img = np.array(mi.render(scene), dtype=np.float64)
+    assert img.shape == ref.shape == (32, 32, 3 + 1 + 3 + 1)
+    depth, normal, cell = slice(3, 4), slice(4, 7), slice(7, 8)
+    hit = ref[..., depth] > 0
+    assert hit.sum() > 100 and np.array_equal(img[..., depth] > 0, hit)
+    assert np.max(np.abs(img[..., depth] - ref[..., depth])[hit] / ref[..., depth][hit]) <= 1e-6
+    assert np.max(np.abs(img[..., normal] - ref[..., normal])) <= 1e-4
+    assert np.array_equal(img[..., cell], ref[..., cell])   # the whole grid's node index
+    assert np.max(np.abs(img[..., :3] - ref[..., :3])) <= 5e-5

@@ -201,6 +201,11 @@ class BrickedSurface:
         import mitsuba as mi
         self._shape_ptr = mi.ShapePtr(shape)
 
+    @property
+    def shape_ptr(self):
+        """The shape pointer hits report (the bound stand-in), as IsoSurface has it."""
+        return self._shape_ptr
+
     def bbox(self):
         import mitsuba as mi
         bb = mi.ScalarBoundingBox3f()
@@ -212,6 +217,10 @@ class BrickedSurface:
 
     def primitive_count(self) -> int:
         return 1
+
+    def traversal_steps(self, ray, active=True):
+        raise ParameterError("the steps AOV (traversal steps per ray) is not available "
+                             "for bricked iso-surfaces: a ray's steps are split over bricks")
 
     # ------------------------------------------------------------- the passes
     def _pass(self, ray, active, mode):
