@@ -12,19 +12,14 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-import isomitsuba
 from isomitsuba import cli
 
 ROOT = Path(__file__).resolve().parent.parent
 BRAIN = ROOT / "data" / "brainsmall.den"
 SCENE = ROOT / "scenes" / "brain.xml"
 
-pytestmark = pytest.mark.skipif(not BRAIN.exists(), reason=f"{BRAIN} missing (make setup)")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def variant():
-    isomitsuba.set_variant("llvm_ad_rgb")
+pytestmark = [pytest.mark.usefixtures("variant"),        # tests/conftest.py
+              pytest.mark.skipif(not BRAIN.exists(), reason=f"{BRAIN} missing (make setup)")]
 
 
 @pytest.fixture(scope="module")
