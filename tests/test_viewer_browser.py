@@ -224,7 +224,8 @@ def test06_port_in_use(server):
 
 
 def test07_file_that_does_not_load(tmp_path):
-    """On the terminal: a volume that does not load exits 2 with one line."""
+    """On the terminal: a volume that does not load, or a scene given an iso outside
+    its data range, exits 2 with one line."""
     bad = tmp_path / "broken.den"
     bad.write_bytes(b"not a volume")
     run = subprocess.run([sys.executable, "-m", "isomitsuba.cli", "view", str(bad),
@@ -232,6 +233,13 @@ def test07_file_that_does_not_load(tmp_path):
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert run.returncode == 2
     assert run.stderr.startswith("isomitsuba: error: ") and "broken.den" in run.stderr
+    # A scene whose iso-surface gets an iso-value outside the data range
+    run = subprocess.run([sys.executable, "-m", "isomitsuba.cli", "view",
+                          str(ROOT / "scenes" / "brain.xml"), "--iso", "500",
+                          "--no-browser", "--port", "0"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert run.returncode == 2
+    assert "strictly within" in run.stderr and "Traceback" not in run.stderr
 
 
 def test08_touch_pinch_zooms(page):
