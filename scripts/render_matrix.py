@@ -14,7 +14,8 @@ Scenes: BrainSmall at iso 40 (the benchmark placement of ``scripts/bench_core.py
 ``hit_error`` and the spawned rays count too), ``RES`` x ``RES`` pixels, 1 sample per
 pixel. Each image is one ``.npy`` file (float32, H x W x 3), named
 ``{scene}-{method}-{normals}-{traversal}.npy``. The script defines its scenes itself, so
-that it runs unchanged on revisions from before the study package existed.
+that it runs unchanged on revisions from before the study package existed (the parent
+process exports the revision with :func:`isomitsuba.study.report.export_revision`).
 """
 
 from __future__ import annotations
@@ -109,11 +110,9 @@ def render_all(out: Path, only: str | None = None) -> int:
 
 def render_revision(rev: str, out: Path, only: str | None) -> int:
     """Export ``rev`` with git archive and render it in a child process."""
+    from isomitsuba.study.report import export_revision
     with tempfile.TemporaryDirectory(prefix="isomitsuba-rev-") as tree:
-        archive = subprocess.run(["git", "-C", str(REPO), "archive", rev], check=True,
-                                 capture_output=True).stdout
-        subprocess.run(["tar", "-x", "-C", tree], input=archive, check=True)
-        (Path(tree) / "data").symlink_to(REPO / "data")
+        export_revision(REPO, rev, tree)
         env = dict(os.environ, PYTHONPATH=tree)
         cmd = [sys.executable, str(Path(__file__).resolve()), "--out", str(out),
                "--tree", tree] + (["--only", only] if only else [])

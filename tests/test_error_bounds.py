@@ -24,10 +24,10 @@ def family(name, n=20000, seed=3):
 
 
 def cubic_parts(cases):
-    """Float64 coefficients (lowest first) of each case's cubic in t, and its value
-    at a parameter."""
+    """Float64 coefficients (a, b, c, d), highest degree first, of each case's cubic in
+    t, and its value at a parameter."""
     k = R.cubic64(cases.c - cases.iso[:, None], cases.o, cases.d)
-    at = lambda t: ((k[:, 3] * t + k[:, 2]) * t + k[:, 1]) * t + k[:, 0]
+    at = lambda t: ((k[:, 0] * t + k[:, 1]) * t + k[:, 2]) * t + k[:, 3]
     return k, at
 
 
@@ -86,11 +86,11 @@ def test03_interpolation_error_bounds(method):
     t = R.run_cells(cases, method)
     k, at = cubic_parts(cases)
     t0, t1 = cases.t0.astype(np.float64), cases.t1.astype(np.float64)
-    d1 = lambda s: (3 * k[:, 3] * s + 2 * k[:, 2]) * s + k[:, 1]
-    d2 = lambda s: 6 * k[:, 3] * s + 2 * k[:, 2]
-    # f' is a parabola: its extremum at -k2 / (3 k3), if inside
+    d1 = lambda s: (3 * k[:, 0] * s + 2 * k[:, 1]) * s + k[:, 2]
+    d2 = lambda s: 6 * k[:, 0] * s + 2 * k[:, 1]
+    # f' is a parabola: its extremum at -b / (3 a), if inside
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        s_ext = np.clip(np.where(k[:, 3] != 0, -k[:, 2] / (3 * k[:, 3]), t0), t0, t1)
+        s_ext = np.clip(np.where(k[:, 0] != 0, -k[:, 1] / (3 * k[:, 0]), t0), t0, t1)
     d1_all = np.stack([d1(t0), d1(t1), d1(s_ext)])
     monotone = (np.sign(d1_all) == np.sign(d1_all[0])).all(axis=0)
     min_d1 = np.abs(d1_all).min(axis=0)

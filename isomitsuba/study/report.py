@@ -169,3 +169,19 @@ def run_timed_child(cmd, what: str, env=None):
             return json.loads(line[len(TIMES_PREFIX):])
     raise RuntimeError(f"timing child for {what} failed:\n{proc.stdout[-2000:]}\n"
                        f"{proc.stderr[-2000:]}")
+
+
+# ------------------------------------------------------------------ Revisions -----------
+
+def export_revision(repo, rev: str, folder) -> None:
+    """Write the files of git revision ``rev`` of ``repo`` into ``folder`` (``git
+    archive``), with ``data/`` linked to the repository's, so that a child process with
+    ``PYTHONPATH=folder`` runs exactly the committed code of ``rev``."""
+    import subprocess
+    from pathlib import Path
+    archive = subprocess.run(["git", "-C", str(repo), "archive", rev], check=True,
+                             capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive, check=True)
+    data = Path(repo) / "data"
+    if data.exists():
+        (Path(folder) / "data").symlink_to(data.resolve())
