@@ -14,7 +14,9 @@ names it, renders, and checks the result against a built-in component:
 - test04: a volume reader (``.toy``), read through the shape's ``filename``;
 - test05: an integrator (``isodepth``: the first hit's distance), through the bridge;
 - test06, test07: the registries import without a Mitsuba variant; the two spellings of
-  the BrainSmall placement agree.
+  the BrainSmall placement agree;
+- test08: ``scripts/render_matrix.py --compare`` (the refactoring check) fails on one
+  changed ulp and on a missing image.
 """
 
 import subprocess
@@ -267,3 +269,29 @@ def test07_one_brain_placement(mi):
                if hasattr(s, "isosurface"))
     m = np.array(iso._grid_to_world_s.matrix, dtype=np.float64)
     assert np.allclose(m, BRAIN_TO_WORLD, atol=1e-6)
+
+
+@pytest.mark.slow
+def test08_render_matrix_compare(tmp_path):
+    """scripts/render_matrix.py --compare: exit 0 only when every image of both runs is
+    bit-identical; a changed value (even by one ulp) or a missing image fails."""
+    from pathlib import Path
+    script = Path(__file__).resolve().parent.parent / "scripts" / "render_matrix.py"
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    img = np.random.default_rng(0).random((4, 4, 3)).astype(np.float32)
+    for d in (a, b):
+        np.save(d / "x.npy", img)
+        np.save(d / "y.npy", img * 2)
+    run = lambda: subprocess.run([sys.executable, str(script), "--compare", str(a), str(b)],
+                                 capture_output=True, text=True, timeout=120)
+    done = run()
+    assert done.returncode == 0 and "2 of 2 images bit-identical" in done.stdout
+    img[1, 2, 0] = np.nextafter(img[1, 2, 0], np.float32(2))
+    np.save(b / "x.npy", img)
+    done = run()
+    assert done.returncode == 1 and "DIFFERS x.npy: 1 values" in done.stdout
+    np.save(b / "x.npy", img * 0 + np.load(a / "x.npy"))
+    (b / "y.npy").unlink()
+    done = run()
+    assert done.returncode == 1 and "MISSING in one run: y.npy" in done.stdout
