@@ -65,6 +65,7 @@ def test05_iso_live_only_when_it_feeds_every_isosurface(tmp_path):
     assert not iso_is_live(other)       # $iso also sizes a sphere: reload per value
 
 
+@pytest.mark.slow
 def test06_cli_refusals(tmp_path):
     def run(*args):
         return subprocess.run([sys.executable, "-m", "isomitsuba.cli", "sweep", *args],

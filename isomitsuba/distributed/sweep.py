@@ -22,7 +22,7 @@ Workers load the scene once and keep it (:mod:`.worker`): each frame only moves 
 sensor (its ``to_world``, through ``mi.traverse``) and, when the scene takes ``$iso``
 in every iso-surface and nowhere else, sets the iso-value with
 :meth:`IsoSurface.set_iso`; both are opaque kernel inputs, so a worker compiles its
-kernels once. Other swept parameters are baked into the scene: a worker reloads it when
+kernels once (and one more the first time the sensor moves; docs/distributed.md). Other swept parameters are baked into the scene: a worker reloads it when
 they change (it keeps the last two scenes). Dask schedules the frames, retries a
 failed task ``retries`` times and re-runs tasks lost with a killed worker.
 """
