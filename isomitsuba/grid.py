@@ -32,6 +32,23 @@ def gather(source, index, active, dtype=None):
     return source[index] if active else 0
 
 
+# Samples whose largest magnitude lies outside [2^-VALUE_EXP, 2^VALUE_EXP] are scaled by
+# a power of two into [1, 2) on upload (exact; see GridStore.value_scale): products and
+# squares of corner values and gradients then stay inside float32's range
+VALUE_EXP = 32
+
+
+def pow2_scale(magnitude, lo_exp: int, hi_exp: int):
+    """Per element of ``magnitude`` (array-like, >= 0), the power of two (float32) that
+    maps it into ``[1, 2)`` where it lies outside ``[2^lo_exp, 2^hi_exp)``, else 1 (also
+    for zero or non-finite magnitudes). Multiplying float32 values by it is exact
+    (barring underflow of values 2^-126 below the largest)."""
+    magnitude = np.asarray(magnitude, dtype=np.float64)
+    exp = np.frexp(magnitude)[1] - 1               # magnitude in [2^exp, 2^(exp + 1))
+    keep = (exp >= lo_exp) & (exp < hi_exp) | ~np.isfinite(magnitude) | (magnitude == 0)
+    return np.where(keep, 1.0, np.ldexp(1.0, -exp)).astype(np.float32)
+
+
 def upload(array: np.ndarray):
     """A flat float32 Dr.Jit buffer of ``array``: a Dr.Jit-owned copy in JIT variants
     (arrays mapped straight from numpy get scalar gathers), a dynamic array in scalar

@@ -133,7 +133,7 @@ import mitsuba as mi
 import numpy as np
 
 from .cell import make_method
-from .grid import CORNERS, GridStore, trilinear, upload
+from .grid import CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload
 from .normals import make_normals
 from .normals.exact import exact_gradient
 from .shape_props import (METHOD_PARAMETERS, PARAMETERS, READER_PARAMETERS,  # noqa: F401
@@ -226,6 +226,14 @@ class IsoSurface:
     def _build_grid(self) -> GridStore:
         """Upload what the chosen normal estimator and traversal read, once per volume."""
         v = self.volume.data
+        # ---- float32 extremes: samples beyond [2^-32, 2^32] in magnitude are scaled by
+        # a power of two (exact, and a no-op for ordinary data) so that corner
+        # differences, cubic coefficients and squared gradients stay finite; the
+        # iso-value is scaled alike (set_iso)
+        lo, hi = self.volume.value_range
+        self._value_scale = float(pow2_scale(max(abs(lo), abs(hi)), -VALUE_EXP, VALUE_EXP))
+        if self._value_scale != 1.0:
+            v = v * np.float32(self._value_scale)
         extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
         grid = GridStore(values=upload(v), shape_xyz=self.volume.shape_xyz, **extra)
         # Min-max bricks on the CPU, built per size on first use: the clip box of every
@@ -256,14 +264,17 @@ class IsoSurface:
         rays are clipped.
         """
         self._iso_value = self.volume.check_iso(iso)
-        self._iso = dr.opaque(mi.Float, self._iso_value)
-        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), self._iso_value,
+        # In the grid store's units (scaled like the samples: _build_grid)
+        iso_grid = self._iso_value if self._value_scale == 1.0 else \
+            float(np.float32(self._iso_value) * np.float32(self._value_scale))
+        self._iso = dr.opaque(mi.Float, iso_grid)
+        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), iso_grid,
                               OCCUPIED_BRICK, self.volume.shape_xyz)
         if dr.is_jit_v(mi.Float):
             self._occupied = (dr.opaque(mi.Vector3d, lo), dr.opaque(mi.Vector3d, hi))
         else:
             self._occupied = (mi.Vector3d(lo), mi.Vector3d(hi))
-        self.grid_traversal.set_iso(self._iso_value)
+        self.grid_traversal.set_iso(iso_grid)
 
     def bind(self, shape):
         """Report hits as belonging to ``shape`` (the native stand-in in 3.9.1)."""
