@@ -277,7 +277,7 @@ MUTANTS = [
       "mi.Normal3f(-grad[0], -grad[1], -grad[2])", "mi.Normal3f(grad[0], grad[1], grad[2])",
       "tests/test_shape.py", "normals face the higher-value side"),
     m("iso-not-opaque", "isomitsuba/shape.py",
-      "self._iso = dr.opaque(mi.Float, self._iso_value)", "self._iso = mi.Float(self._iso_value)",
+      "self._iso = dr.opaque(mi.Float, iso_grid)", "self._iso = mi.Float(iso_grid)",
       "tests/test_shape.py -k test16", "the iso-value is baked into the kernel"),
     m("hits-beyond-maxt", "isomitsuba/shape.py",
       "        found &= t <= ray.maxt\n", "",
