@@ -39,6 +39,7 @@ def test01_other_series_compressed_files_ignored(tmp_path):
         shutil.copy(shipped(name), tmp_path / name)
     v = read_volume(paths[2])
     np.testing.assert_array_equal(v.data, ramp())
+    assert v.source_dtype == "int16"                  # what `info` prints as the type
     with pytest.raises(VolumeDataError) as e:
         read_volume(tmp_path)
     message = str(e.value)

@@ -142,10 +142,14 @@ def naming(path) -> Iterator[None]:
         raise named from e
 
 
-def make_volume(path, data: np.ndarray, **geometry) -> Volume:
-    """``Volume(data, **geometry)``, with the path in any error."""
+def make_volume(path, data: np.ndarray, source_dtype=None, **geometry) -> Volume:
+    """``Volume(data, **geometry)``, with the path in any error; ``source_dtype`` names
+    the file's sample type where ``data`` was already converted (DICOM slices)."""
     with naming(path):
-        return Volume(data, **geometry)
+        volume = Volume(data, **geometry)
+    if source_dtype is not None:
+        object.__setattr__(volume, "source_dtype", str(np.dtype(source_dtype)))
+    return volume
 
 
 def channel_index(path, n: int, channel: int | None, what: str) -> int:

@@ -400,8 +400,11 @@ def _read_series(pydicom, path, files, parsed: list[_File], own: _File | None,
                 f"{s.path}: DICOM pixel data decode to shape {pixels.shape}: expected "
                 f"(rows, columns) = {(first.rows, first.columns)}")
         data[k] = pixels.astype(np.float64) * s.slope + s.intercept
+        stored = pixels.dtype
         s.dataset = None  # free as we go
-    return make_volume(path, data, to_object=to_object, frame="RAS", nan=nan)
+    rescaled = any(s.slope != 1 or s.intercept != 0 for s in slices)
+    return make_volume(path, data, to_object=to_object, frame="RAS", nan=nan,
+                       source_dtype=None if rescaled else stored)
 
 
 def write_dicom_series(directory: str | os.PathLike, data, *, spacing=(1.0, 1.0, 1.0),
