@@ -31,6 +31,15 @@ def test01_npz_member_and_choice(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04garbage")
     with pytest.raises(VolumeFormatError, match=r"unreadable \.npz archive"):
         read_volume(tmp_path / "bad.npz")
+    # Found by scripts/fuzz_readers.py: a central directory claiming zip version 6.4
+    # (zipfile raises NotImplementedError)
+    blob = bytearray((tmp_path / "one.npz").read_bytes())
+    central = blob.rindex(b"PK\x01\x02")
+    blob[central + 6] = 64                         # "version needed to extract": 6.4
+    (tmp_path / "v64.npz").write_bytes(bytes(blob))
+    with pytest.raises(VolumeFormatError, match=r"unreadable \.npz archive: "
+                                                r"NotImplementedError: zip file version 6\.4"):
+        read_volume(tmp_path / "v64.npz")
 
 
 def test02_member_syntax_only_where_it_means_something(tmp_path):

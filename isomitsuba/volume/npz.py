@@ -26,7 +26,8 @@ def read_npz(path: str | os.PathLike, *, member: str | None = None, nan=None) ->
     """Read array ``member`` (the only one when None) of an ``.npz`` archive."""
     try:
         archive = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, ValueError) as e:
+    except (zipfile.BadZipFile, OSError, ValueError, NotImplementedError) as e:
+        # NotImplementedError: a zip version (or feature) zipfile does not read
         raise library_error(path, ".npz archive", e) from e
     with archive:
         names = {n[:-4] if n.endswith(".npy") else n: n for n in archive.namelist()}
