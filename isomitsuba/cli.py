@@ -25,7 +25,8 @@ Subcommands:
 
 ``sweep scene.xml -o 'out/frame_{i}.exr' [-D key=start:stop:step ...] [--orbit N]
 [--cluster SPEC] [--force]``
-    Many frames on a Dask cluster: see :mod:`isomitsuba.distributed.commands`.
+    Many frames on a Dask cluster; ``render ... --bricks X,Y,Z [--cluster SPEC]`` renders
+    one frame data-parallel: see :mod:`isomitsuba.distributed.commands`.
 
 ``view VOLUME|SCENE.xml [--iso V] [--port P] [--no-browser] [--max-spp N]``
     Explore the iso-surfaces in a browser: a local server (127.0.0.1) renders on the
@@ -254,6 +255,14 @@ def _render(args) -> int:
     params = {} if volume_mode else _parse_defines(args.define, args.spp)
     if volume_mode and args.spp is not None and args.spp < 1:
         raise CLIError(f"--spp must be at least 1, got {args.spp}")
+    if args.bricks is not None or args.cluster is not None:   # data-parallel, on Dask
+        from .distributed.commands import run_render_bricks
+        if args.bricks is None:
+            raise CLIError("--cluster renders with --bricks X,Y,Z (sweeps: isomitsuba sweep)")
+        if volume_mode:
+            raise CLIError("--bricks renders an XML scene: write one for this volume with "
+                           "--save-scene S.xml, then render S.xml --bricks X,Y,Z")
+        return run_render_bricks(args, params, out_exr)
 
     import mitsuba as mi
 
@@ -496,6 +505,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=argparse.SUPPRESS)
     render.set_defaults(func=_render)
+    from .distributed.commands import add_render_options, add_sweep   # Dask
+    add_render_options(render)
 
     info = sub.add_parser("info", help="describe a volume file and suggest iso-values",
                           description="Dimensions, geometry (origin, axes, orientation, "
@@ -509,7 +520,6 @@ def _parser() -> argparse.ArgumentParser:
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)
 
-    from .distributed.commands import add_sweep     # distributed rendering (Dask)
     add_sweep(sub, DEFAULT_VARIANT)
 
     view = sub.add_parser("view", help="explore iso-surfaces interactively in a browser",

@@ -233,18 +233,28 @@ def test05_an_integrator(mi):
 
 @pytest.mark.slow
 def test06_registries_import_without_a_variant():
-    code = ("import mitsuba as mi; assert mi.variant() is None\n"
+    import json
+
+    from isomitsuba.cell import METHODS
+    from isomitsuba.normals import NORMALS
+    from isomitsuba.shape_props import parameters
+    from isomitsuba.traversal import TRAVERSALS
+    code = ("import json, mitsuba as mi; assert mi.variant() is None\n"
             "from isomitsuba.cell import METHODS\n"
             "from isomitsuba.normals import NORMALS\n"
             "from isomitsuba.traversal import TRAVERSALS\n"
             "from isomitsuba.shape_props import parameters\n"
-            "print(len(METHODS), len(NORMALS), len(TRAVERSALS), len(parameters()))")
+            "print(json.dumps([list(METHODS), list(NORMALS), list(TRAVERSALS), "
+            "list(parameters())]))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    # 5 methods, 3 estimators, 5 traversals; 7 + 4 traversal + to_world + 2 method +
-    # 7 reader parameters (dims, dtype, byteorder, channel, origin, nan, cap)
-    assert done.stdout.split() == ["5", "3", "5", "21"]
+    methods, normals, traversals, params = json.loads(done.stdout.strip().splitlines()[-1])
+    # The same registries as with a variant set, and every traversal and method
+    # parameter among the scene keys
+    assert (methods, normals, traversals) == (list(METHODS), list(NORMALS), list(TRAVERSALS))
+    assert params == list(parameters())
+    assert {"brick", "depth", "factors", "step", "eps", "iterations"} <= set(params)
 
 
 def test07_one_brain_placement(mi):

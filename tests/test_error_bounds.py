@@ -11,14 +11,11 @@ applied).
 import numpy as np
 import pytest
 
-import isomitsuba
 from isomitsuba.data import brainsmall_path
 from isomitsuba.study import cases as R
+from isomitsuba.study.rays import brain_rays
 
-
-@pytest.fixture(scope="module", autouse=True)
-def variant():
-    isomitsuba.set_variant("llvm_ad_rgb")
+pytestmark = pytest.mark.usefixtures("variant")
 
 
 def family(name, n=20000, seed=3):
@@ -27,10 +24,10 @@ def family(name, n=20000, seed=3):
 
 
 def cubic_parts(cases):
-    """Float64 coefficients (lowest first) of each case's cubic in t, and its value
-    at a parameter."""
+    """Float64 coefficients (a, b, c, d), highest degree first, of each case's cubic in
+    t, and its value at a parameter."""
     k = R.cubic64(cases.c - cases.iso[:, None], cases.o, cases.d)
-    at = lambda t: ((k[:, 3] * t + k[:, 2]) * t + k[:, 1]) * t + k[:, 0]
+    at = lambda t: ((k[:, 0] * t + k[:, 1]) * t + k[:, 2]) * t + k[:, 3]
     return k, at
 
 
@@ -89,11 +86,11 @@ def test03_interpolation_error_bounds(method):
     t = R.run_cells(cases, method)
     k, at = cubic_parts(cases)
     t0, t1 = cases.t0.astype(np.float64), cases.t1.astype(np.float64)
-    d1 = lambda s: (3 * k[:, 3] * s + 2 * k[:, 2]) * s + k[:, 1]
-    d2 = lambda s: 6 * k[:, 3] * s + 2 * k[:, 2]
-    # f' is a parabola: its extremum at -k2 / (3 k3), if inside
+    d1 = lambda s: (3 * k[:, 0] * s + 2 * k[:, 1]) * s + k[:, 2]
+    d2 = lambda s: 6 * k[:, 0] * s + 2 * k[:, 1]
+    # f' is a parabola: its extremum at -b / (3 a), if inside
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        s_ext = np.clip(np.where(k[:, 3] != 0, -k[:, 2] / (3 * k[:, 3]), t0), t0, t1)
+        s_ext = np.clip(np.where(k[:, 0] != 0, -k[:, 1] / (3 * k[:, 0]), t0), t0, t1)
     d1_all = np.stack([d1(t0), d1(t1), d1(s_ext)])
     monotone = (np.sign(d1_all) == np.sign(d1_all[0])).all(axis=0)
     min_d1 = np.abs(d1_all).min(axis=0)
@@ -112,16 +109,12 @@ def test03_interpolation_error_bounds(method):
 
 
 @pytest.fixture(scope="module")
-def brain_rays():
-    import mitsuba as mi
+def brain_hits(mi):
+    """4000 unit rays at BrainSmall (iso 65.5), their first and second roots (float64
+    reference) and a tracer for shape parameters."""
     from isomitsuba.shape import IsoSurface
     from isomitsuba.reference import first_hit
-    rng = np.random.default_rng(4)
-    centre = np.array([63.5, 63.5, 41.5])
-    u = rng.normal(size=(4000, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = (centre + 150 * u).astype(np.float32)
-    d = (centre + rng.uniform(-50, 50, (4000, 3)) - o).astype(np.float32)
+    o, d = brain_rays(np.random.default_rng(4), 4000, spread=50)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     probe = IsoSurface({"filename": brainsmall_path(), "iso": 65.5})
@@ -137,7 +130,7 @@ def brain_rays():
 
 
 @pytest.mark.parametrize("step", [0.5, 2.0])
-def test04_march_bounds(brain_rays, step):
+def test04_march_bounds(brain_hits, step):
     """The march samples every ``step`` cells and refines inside the first segment with
     a sign change (16 Illinois steps). So (4000 BrainSmall rays, iso 65.5):
 
@@ -149,7 +142,7 @@ def test04_march_bounds(brain_rays, step):
       float32 ulps of s ~ 150; one Illinois step instead of 16 gives ~0.03);
     - it loses at most 5 % of the first hits at step 0.5 and 25 % at step 2 (measured
       64 and 324 of 2151: 3.0 % and 15 %)."""
-    trace, t1, t2 = brain_rays
+    trace, t1, t2 = brain_hits
     t = trace(traversal="march", step=step)
     hit, ref = np.isfinite(t), np.isfinite(t1)
     assert ref.sum() > 1500
@@ -161,3 +154,40 @@ def test04_march_bounds(brain_rays, step):
     assert (t2[lost] - t1[lost] <= step * (1 + 1e-6)).all()
     assert np.abs(t[first] - t1[first]).max() <= 1e-4
     assert lost.sum() <= (0.05 if step == 0.5 else 0.25) * ref.sum()
+
+
+def test05_schwarze_failure_rate_on_random_cells():
+    """schwarze claims no exactness (a closed form, ill-conditioned near degenerate
+    cubics), so its bounds are measured ones, about 1.5-2x: on 10000 random cells no
+    NaN, no hit outside the interval, failures (missed, wrong root, inaccurate; the
+    report's scoring) <= 6 % (measured 4.0 %, docs/robustness.md 3.9 % of 20000),
+    hit/miss disagreements <= 70 (measured 36), depth p99 <= 1.6e-3 cells (measured
+    8.1e-4)."""
+    cases = R.cells_random(np.random.default_rng(3), 10000)
+    refs = R.reference_set(cases)
+    t = R.run_cells(cases, "schwarze")
+    s = R.score_cells(cases, t, refs)
+    assert s["nan"] == 0 and s["outside"] == 0
+    assert s["fail"] <= 0.06 * s["n"], s["fail"]
+    ref = refs[:, 0]
+    assert (np.isfinite(t) != np.isfinite(ref)).sum() <= 70
+    both = np.isfinite(t) & np.isfinite(ref)
+    err = np.abs(t[both] - ref[both]) * np.linalg.norm(cases.d[both], axis=1)
+    assert np.percentile(err, 99) <= 1.6e-3
+
+
+def test06_march_places_hits_by_the_method_rule(brain_hits):
+    """march with ``midpoint`` puts the hit in the middle of the first segment whose
+    ends bracket the iso-value, so where that segment holds the first root alone (no
+    second root within a step), |t - root| <= step / 2 (step 2 cells; plus 1e-4 of
+    rounding); with ``linear`` on the chord, inside the segment: |t - root| <= step."""
+    trace, t1, t2 = brain_hits
+    step = 2.0
+    with np.errstate(invalid="ignore"):             # inf - inf: no root at all
+        alone = np.isfinite(t1) & ~(t2 - t1 <= step)
+    for method, bound in (("midpoint", step / 2), ("linear", step)):
+        t = trace(traversal="march", step=step, method=method)
+        assert np.isfinite(t[alone]).all()
+        err = np.abs(t[alone] - t1[alone])
+        assert err.max() <= bound + 1e-4, (method, err.max())
+        assert np.median(err) > 1e-3              # not exact: the rule, not a root
