@@ -349,12 +349,14 @@ def _print_geometry(volume) -> None:
 def _info(args) -> int:
     from .data import resolve_data_file
     from .isovalues import OTSU_BINS, suggest
+    from .distributed.commands import zarr_options
     from .volume.params import load_volume
     from .volume.volume import NonFiniteError
 
     path = Path(args.volume)
     props = {"filename": str(path if path.exists() or ":" in str(path)
-                             else resolve_data_file(str(path))), **_reader_options(args)}
+                             else resolve_data_file(str(path))), **_reader_options(args),
+             **zarr_options(args)}
     refused = 0                 # NaN / inf samples, without --nan: counted, shown as min
     try:
         try:
@@ -505,7 +507,7 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=argparse.SUPPRESS)
     render.set_defaults(func=_render)
-    from .distributed.commands import add_render_options, add_sweep   # Dask
+    from .distributed.commands import add_render_options, add_sweep, add_zarr_options
     add_render_options(render)
 
     info = sub.add_parser("info", help="describe a volume file and suggest iso-values",
@@ -516,6 +518,7 @@ def _parser() -> argparse.ArgumentParser:
                                      "DICOM folder, or a data-set name such as "
                                      "brainsmall.den")
     _add_reader_options(info)
+    add_zarr_options(info)
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)

@@ -125,3 +125,21 @@ def test08_info_cli(ome):
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "28 x 24 x 20 nodes" in r.stdout and "spacing     0.25, 0.5, 2.5" in r.stdout
+
+
+@pytest.mark.slow
+def test09_info_level_and_memory(ome):
+    def info(*args):
+        return subprocess.run([sys.executable, "-m", "isomitsuba.cli", "info", str(ome),
+                               *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = info("--level", "1")
+    assert r.returncode == 0, r.stderr
+    assert "14 x 12 x 20 nodes" in r.stdout and "spacing     0.5, 1, 2.5" in r.stdout
+    r = info("--memory", f"{20 * 24 * 28 * 4 - 1}")
+    assert r.returncode == 0 and "14 x 12 x 20 nodes" in r.stdout
+    r = info("--level", "7")
+    assert r.returncode == 2 and r.stderr.startswith("isomitsuba: error: ") \
+        and "level 7 out of range: the store has levels 0..2" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "isomitsuba.cli", "info", "brainsmall.den",
+                        "--level", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "level do not apply to VolPack .den files" in r.stderr

@@ -82,10 +82,22 @@ def add_render_options(render):
                    help="split each iso-surface's volume into X x Y x Z bricks traced on "
                         "the cluster, hits composited here (one sensor, one pass)")
     g.add_argument("--cluster", default=None, help=CLUSTER_HELP + " (with --bricks)")
-    g.add_argument("--level", type=int, default=None,
-                   help="Zarr / OME-Zarr pyramid level (with --bricks; default 0)")
-    g.add_argument("--memory", default=None, metavar="BYTES",
-                   help="pick the finest Zarr level whose float32 samples fit, e.g. 2GiB")
+    add_zarr_options(g, " (with --bricks)")
+
+
+def add_zarr_options(parser, when=""):
+    """``--level`` and ``--memory``: which pyramid level of a Zarr / OME-Zarr store."""
+    parser.add_argument("--level", type=int, default=None,
+                        help=f"Zarr / OME-Zarr pyramid level{when} (default 0, the finest)")
+    parser.add_argument("--memory", default=None, metavar="BYTES",
+                        help=f"the finest Zarr level whose float32 samples fit in BYTES, "
+                             f"e.g. 2GiB{when}")
+
+
+def zarr_options(args) -> dict:
+    """``--level`` / ``--memory`` as reader options (only those given)."""
+    out = {"level": args.level, "memory": _bytes(args.memory)}
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def _bytes(text):

@@ -96,7 +96,8 @@ def load_volume(props) -> Volume:
             _resolve(str(filename)), spacing=spacing, origin=origin, nan=nan,
             dims=None if dims is None else _numbers("dims", dims, 3, int),
             dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
-            channel=None if channel is None else _numbers("channel", channel, 1, int)[0])
+            channel=None if channel is None else _numbers("channel", channel, 1, int)[0],
+            level=get(props, "level"), memory=get(props, "memory"))   # Zarr (info --level)
     else:
         volume = Volume(np.array(data), spacing=1.0 if spacing is None else spacing,
                         origin=origin, nan=nan)
