@@ -255,6 +255,9 @@ def _render(args) -> int:
     params = {} if volume_mode else _parse_defines(args.define, args.spp)
     if volume_mode and args.spp is not None and args.spp < 1:
         raise CLIError(f"--spp must be at least 1, got {args.spp}")
+    if args.bricks is None and (args.level is not None or args.memory is not None):
+        raise CLIError("--level / --memory pick a Zarr level for --bricks renders (the "
+                       "isosurface shape reads level 0)")
     if args.bricks is not None or args.cluster is not None:   # data-parallel, on Dask
         from .distributed.commands import run_render_bricks
         if args.bricks is None:

@@ -1,5 +1,5 @@
 """The frames of a sweep, without a cluster: ranges, lists, the output pattern, which
-parameter is set live, and the CLI's refusals."""
+parameter is set live, and the CLI's refusals (sweep and render's Dask options)."""
 
 import subprocess
 import sys
@@ -76,4 +76,12 @@ def test06_cli_refusals(tmp_path):
     assert r.returncode == 2 and "scene file not found: missing.xml" in r.stderr
     r = run("scenes/brain.xml", "-o", str(tmp_path / "f{i}.exr"), "-s", "3")
     assert r.returncode == 2 and "sensor index 3 out of range" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "isomitsuba.cli", "render", "scenes/brain.xml",
+                        "-o", str(tmp_path / "r.exr"), "--level", "1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--level / --memory pick a Zarr level for --bricks" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "isomitsuba.cli", "render", "scenes/brain.xml",
+                        "-o", str(tmp_path / "r.exr"), "--cluster", "local:1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--cluster renders with --bricks X,Y,Z" in r.stderr
     assert not list(tmp_path.iterdir())
