@@ -62,9 +62,8 @@ def test01_sweep_frames_match_single_process(client, tmp_path):
     # Angle 180 sees the back of the head: another image
     assert not np.allclose(_exr(tmp_path / "f1_iso30.exr"), _exr(tmp_path / "f0_iso30.exr"))
     # Each worker loaded the scene once and set the iso-value for the other frames
-    builds = [w["builds"].get("scene", 0) for w in client.run(
-        lambda: __import__("isomitsuba.distributed.worker", fromlist=["x"]).report()
-    ).values()]
+    from isomitsuba.distributed import worker
+    builds = [w["builds"].get("scene", 0) for w in client.run(worker.report).values()]
     assert sum(builds) <= 2 and max(builds) == 1
 
 

@@ -221,6 +221,19 @@ def render_frame(job: dict) -> dict:
 
 
 # ------------------------------------------------------------------ the client
+def _frame_error(e, frame):
+    """What a failed frame raises: bad input as its own type with the frame named; a
+    worker that kept dying on it (Dask's KilledWorker) as a ClusterError."""
+    from distributed import KilledWorker
+    where = f"frame {frame.index} ({frame.path})"
+    if isinstance(e, KilledWorker):
+        return ClusterError(f"{where}: the workers rendering it died (out of memory? give "
+                            f"the workers more memory or render fewer pixels)")
+    if isinstance(e, ValueError):
+        return type(e)(f"{where}: {e}")
+    return e
+
+
 @dataclass
 class SweepResult:
     """What a sweep did: frames written and skipped (paths), seconds per written frame
@@ -306,8 +319,7 @@ def sweep(scene, output, defines=None, *, sensors=(0,), orbit=None, axis=(0, 0, 
                 try:
                     out = future.result()
                 except Exception as e:
-                    raise type(e)(f"frame {frame.index} ({frame.path}): {e}") from e \
-                        if isinstance(e, ValueError) else e
+                    raise _frame_error(e, frame) from e
                 _write_whole(out, frame.path)
                 bar.finish()
                 bar.clear()
