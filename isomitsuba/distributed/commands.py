@@ -17,8 +17,6 @@ import argparse
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import ParameterError
 
 CLUSTER_HELP = ("Dask cluster: 'local' (one worker process per core, the default), "
@@ -116,7 +114,7 @@ def run_render_bricks(args, params: dict, out_exr: Path) -> int:
     import time
 
     from .composite import render_bricks
-    from .sweep import _write_whole
+    from .sweep import _write_whole, as_record
 
     if args.passes != 1:
         raise ParameterError("--passes does not combine with --bricks (one pass per frame)")
@@ -130,10 +128,7 @@ def run_render_bricks(args, params: dict, out_exr: Path) -> int:
                            level=args.level, memory=_bytes(args.memory),
                            variant=args.variant, **params)
     seconds = time.perf_counter() - t0
-    image = np.array(bitmap, dtype=np.float32)
-    names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
-    _write_whole({"image": image, "names": names, "format": bitmap.pixel_format().name},
-                 out_exr)
+    _write_whole(as_record(bitmap), out_exr)
     print(f"isomitsuba: rendered {args.scene} in {args.bricks} bricks in {seconds:.2f} s "
           f"(cluster start, brick reads and JIT compilation included)")
     print(f"isomitsuba: wrote {out_exr} (linear float EXR) and "

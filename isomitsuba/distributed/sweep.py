@@ -213,11 +213,16 @@ def render_frame(job: dict) -> dict:
     spp = sensor.sampler().sample_count()
     bitmap, _ = _render_passes(scene, sensor, split_samples(spp, 1),
                                Progress(1, stream=io.StringIO()), "")
-    seconds = time.perf_counter() - t0
+    return {**as_record(bitmap), "seconds": time.perf_counter() - t0,
+            "worker": worker.report()}
+
+
+def as_record(bitmap) -> dict:
+    """A film's ``mi.Bitmap`` as plain data (sent back from workers; see _write_whole):
+    the (H, W, C) float32 image, its channel names and pixel format."""
     names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
     return {"image": np.array(bitmap, dtype=np.float32), "names": names,
-            "format": bitmap.pixel_format().name, "seconds": seconds,
-            "worker": worker.report()}
+            "format": bitmap.pixel_format().name}
 
 
 # ------------------------------------------------------------------ the client
