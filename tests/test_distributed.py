@@ -272,3 +272,23 @@ def test12_bricks_isoaov(client, tmp_path):
     assert np.max(np.abs(img[..., normal] - ref[..., normal])) <= 1e-4
     assert np.array_equal(img[..., cell], ref[..., cell])   # the whole grid's node index
     assert np.max(np.abs(img[..., :3] - ref[..., :3])) <= 5e-5
+
+
+def test13_sweep_sensors_through_a_scheduler_address(client, tmp_path):
+    """Two sensors, the cluster named by its scheduler's address (as `--cluster
+    tcp://host:port` does): each frame equals the in-process render of its sensor."""
+    xml = tmp_path / "two.xml"
+    text = SCENE.read_text().replace('value="brainsmall.den"', f'value="{BRAIN}"')
+    start = text.index("<sensor")
+    end = text.index("</sensor>") + len("</sensor>")
+    text = text[:end] + text[start:end].replace('value="31"', 'value="45"') + text[end:]
+    xml.write_text(text)
+    result = sweep(xml, tmp_path / "s{sensor}.exr", ["iso=35"] + RES, sensors=(0, 1),
+                   cluster=client.scheduler.address, log=None)
+    assert len(result.written) == 2
+    isomitsuba.set_variant("llvm_ad_rgb")
+    scene = mi.load_file(str(xml), resx=48, resy=48)
+    for sensor in (0, 1):
+        ref = np.array(mi.render(scene, sensor=sensor), dtype=np.float32)
+        assert np.array_equal(_exr(tmp_path / f"s{sensor}.exr"), ref)
+    assert not np.allclose(_exr(tmp_path / "s0.exr"), _exr(tmp_path / "s1.exr"))
