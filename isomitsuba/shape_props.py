@@ -57,6 +57,10 @@ class IsoSurfaceArgs:
     to_world: np.ndarray         # object -> world, 4 x 4 float64
 
 
+# Parameters renamed when every reader option got one spelling (issue 14): old -> new
+RENAMED = {"dimensions": "dims", "shape_xyz": "dims"}
+
+
 def check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
     valid = parameters()
@@ -65,6 +69,9 @@ def check_unknown(props):
             continue
         if isinstance(props[key], mi.BSDF):
             continue
+        if key in RENAMED:
+            raise ParameterError(f'isosurface: parameter "{key}" is now called '
+                                 f'"{RENAMED[key]}" (same value, "X,Y,Z")')
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
             f'{", ".join(valid)} and a nested <bsdf>')

@@ -724,6 +724,9 @@ def test17_unknown_parameter(mods):
     with pytest.raises(ParameterError, match=r'unknown parameter "isovalue".*valid '
                        r'parameters: .*iso.*nested <bsdf>'):
         shape.IsoSurface({"data": data, "isovalue": 0.5})
+    # A parameter renamed for one spelling across CLI, XML and Python names its new name
+    with pytest.raises(RuntimeError, match=r'parameter "dimensions" is now called "dims"'):
+        load(mi, data=tensor, dimensions="2,2,2")
 
 
 @pytest.mark.parametrize("name,value,valid", [
