@@ -59,6 +59,30 @@ def upload(array: np.ndarray):
     return dr.scalar.ArrayXf(flat)
 
 
+# Bytes per sample of the device buffer, per stored sample type. 16-bit integers are
+# packed two per UInt32 word (Dr.Jit 1.5 has no 16-bit integer arrays): sample i in the
+# low half of word i // 2 when i is even, the high half when odd (little-endian hosts)
+SAMPLE_BYTES = {"uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "float16": 2, "float32": 4}
+
+
+def upload_samples(array: np.ndarray):
+    """``(buffer, dtype)``: the samples ``array`` on the device in their own type
+    (:data:`SAMPLE_BYTES` bytes each; ``dtype`` the type's name), widened to float32 by
+    :meth:`GridStore.value`. Types not listed, and every type in scalar variants, are
+    stored as float32 (:func:`upload`)."""
+    name = np.dtype(array.dtype).name
+    if name not in SAMPLE_BYTES or name == "float32" or not dr.is_jit_v(mi.Float):
+        return upload(array), "float32"
+    flat = np.ascontiguousarray(array).ravel()
+    if name in ("uint16", "int16"):
+        if flat.size % 2:
+            flat = np.concatenate([flat, flat[-1:]])
+        words = flat.astype("<" + flat.dtype.char, copy=False).view("<u4")
+        return dr.copy(mi.UInt32(words)), name
+    cls = {"uint8": "UInt8", "int8": "Int8", "float16": "Float16"}[name]
+    return dr.copy(getattr(mi, cls)(flat)), name
+
+
 def trilinear(c, u):
     """The trilinear interpolant of the corner values ``c`` (``c[i + 2j + 4k]``) at the
     local point ``u`` in ``[0, 1]^3``: along x, then y, then z."""
@@ -71,7 +95,8 @@ def trilinear(c, u):
 class GridStore:
     """Device-side samples of one grid, as every stage after the volume reads them.
 
-    ``values``: the node samples, flat in (Z, Y, X) order; ``shape_xyz``: nodes along X,
+    ``values``: the node samples, flat in (Z, Y, X) order, in their stored type
+    ``dtype`` (:func:`upload_samples`; :meth:`value` widens them); ``shape_xyz``: nodes along X,
     Y, Z; ``gradients``: per-node data a normal estimator asked for (``grid`` normals:
     (Z, Y, X, 3) vertex gradients), else None. Traversal structures (bricks, pyramids)
     belong to the traversal, not here.
@@ -82,6 +107,21 @@ class GridStore:
     values: object
     shape_xyz: tuple             # nodes along X, Y, Z
     gradients: object = None     # (Z, Y, X, 3) vertex gradients, only for 'grid' normals
+    dtype: str = "float32"       # the samples' type in ``values`` (upload_samples)
+
+    def value(self, index, active):
+        """The sample at node ``index`` as ``mi.Float``: gathered in its stored type
+        (:func:`upload_samples`), widened in registers (exact for every stored type)."""
+        if self.dtype == "float32":
+            return gather(self.values, index, active)
+        if self.dtype in ("uint16", "int16"):
+            word = gather(self.values, index >> 1, active, mi.UInt32)
+            half = word >> ((index & 1) << 4)
+            if self.dtype == "uint16":
+                return mi.Float(half & 0xFFFF)
+            return mi.Float(dr.reinterpret_array(mi.Int32, half << 16) >> 16)  # sign-extend
+        return mi.Float(gather(self.values, index, active, getattr(mi, {
+            "uint8": "UInt8", "int8": "Int8", "float16": "Float16"}[self.dtype])))
 
     def node_index(self, idx):
         """Node index of the grid point ``idx`` (a cell's lowest corner), ``mi.UInt32``."""
@@ -98,7 +138,7 @@ class GridStore:
         """The 8 corner values of cell ``idx`` minus ``iso``, ordered c[i + 2j + 4k]."""
         nx, ny, _ = self.shape_xyz
         base = self.node_index(idx)
-        return [gather(self.values, base + (i + nx * (j + ny * k)), active) - iso
+        return [self.value(base + (i + nx * (j + ny * k)), active) - iso
                 for i, j, k in CORNERS]
 
     def corner_gradients(self, idx, active):

@@ -140,10 +140,16 @@ def label_levels(data: np.ndarray) -> np.ndarray | None:
 def between_samples(data: np.ndarray, threshold: float) -> float:
     """The midpoint between the largest sample <= ``threshold`` and the smallest one
     above it: an iso-value that no sample equals, as far from both as possible."""
-    below = float(np.max(data, where=data <= threshold, initial=-np.inf))
-    above = float(np.min(data, where=data > threshold, initial=np.inf))
-    if not (np.isfinite(below) and np.isfinite(above)):
+    # Integer samples cannot hold +-inf: start from the type's own extremes
+    if data.dtype.kind not in "fiu":
+        data = data.astype(np.float32)
+    low, high = ((-np.inf, np.inf) if data.dtype.kind == "f" else
+                 (np.iinfo(data.dtype).min, np.iinfo(data.dtype).max))
+    under = data <= threshold
+    if under.all() or not under.any():
         return float(threshold)
+    below = float(np.max(data, where=under, initial=low))
+    above = float(np.min(data, where=~under, initial=high))
     return 0.5 * (below + above)
 
 

@@ -133,7 +133,8 @@ import mitsuba as mi
 import numpy as np
 
 from .cell import make_method
-from .grid import CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload
+from .grid import (CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload,
+                   upload_samples)
 from .normals import make_normals
 from .normals.exact import exact_gradient
 from .shape_props import (METHOD_PARAMETERS, PARAMETERS, READER_PARAMETERS,  # noqa: F401
@@ -235,7 +236,9 @@ class IsoSurface:
         if self._value_scale != 1.0:
             v = v * np.float32(self._value_scale)
         extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
-        grid = GridStore(values=upload(v), shape_xyz=self.volume.shape_xyz, **extra)
+        values, dtype = upload_samples(v)
+        grid = GridStore(values=values, shape_xyz=self.volume.shape_xyz, dtype=dtype,
+                         **extra)
         # Min-max bricks on the CPU, built per size on first use: the clip box of every
         # traversal (OCCUPIED_BRICK) and the traversal's own structures
         self._bricks = MinMaxBricks(v)

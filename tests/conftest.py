@@ -4,6 +4,8 @@
   the libLLVM first) for the tests that ask for it; ``mi`` and ``dr`` are the Mitsuba
   and Dr.Jit modules with that variant set. Modules whose every test needs the variant
   say ``pytestmark = pytest.mark.usefixtures("variant")``.
+- ``ISOMITSUBA_MEMORY`` is set to 8 GiB (unless set): the memory that refusals of
+  volumes too large to fit compare with, the same on every machine.
 - ``brain``: the BrainSmall samples, float32 (Z, Y, X); skips where the data set is
   missing (``make setup`` installs it).
 
@@ -17,9 +19,15 @@ Tests that start subprocesses or run a whole script or render end to end carry
 ``make test`` runs everything.
 """
 
+import os
+
 import pytest
 
 import isomitsuba
+
+# Refusals of volumes that cannot fit in memory compare with this many bytes (not the
+# machine's MemAvailable), so that they do not depend on what else runs: 8 GiB
+os.environ.setdefault("ISOMITSUBA_MEMORY", str(8 << 30))
 
 VARIANT = "llvm_ad_rgb"
 

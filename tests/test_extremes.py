@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from isomitsuba.study.fields import ball
+from isomitsuba.study.rays import parallel_rays, shape_hits
 
 pytestmark = pytest.mark.usefixtures("variant")
 
@@ -25,21 +26,13 @@ def base_field():
 
 
 def camera_rays(n=40):
-    """n x n parallel rays along +z through the grid (grid space: nodes 0 .. N-1)."""
-    g = np.linspace(2.0, N - 3.0, n)
-    x, y = np.meshgrid(g, g)
-    o = np.stack([x.ravel(), y.ravel(), np.full(x.size, -5.0)], axis=1).astype(np.float32)
-    d = np.tile(np.array([[0.15, -0.1, 1.0]], np.float32), (len(o), 1))
-    return o, d
+    """n x n parallel rays along about +z through the grid (grid space: nodes 0 .. N-1)."""
+    return parallel_rays(2.0, N - 3.0, n, [0.15, -0.1, 1.0], -5.0)
 
 
 def hits_and_normals(mi, data, iso, o, d, **kw):
     from isomitsuba.shape import IsoSurface
-    shape = IsoSurface(data, iso=iso, **kw)
-    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
-    pi = shape.ray_intersect_preliminary(ray)
-    si = shape.compute_surface_interaction(ray, pi)
-    return np.array(pi.t), np.array(si.n).T, np.array(si.p).T
+    return shape_hits(mi, IsoSurface(data, iso=iso, **kw), o, d)[:3]
 
 
 # ------------------------------------------------------------------ sample values ------

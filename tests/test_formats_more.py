@@ -169,7 +169,7 @@ def test08_metaimage_hostile_headers(tmp_path):
         (base, bytes(100), r"truncated MetaImage data .*expected 240 bytes, found 100"),
         (base, bytes(300), r"60 bytes too long"),
         (base.replace("6 5 4", "65536 65536 65536"), b"", r"give 281474976710656 "
-                                                          r"samples, more than the limit"),
+                                                          r"samples, more than fit in memory"),
         (base.replace("MET_SHORT", "MET_STRING"), bytes(240), r"unsupported MetaImage "
                                                               r"ElementType 'MET_STRING'"),
         (base.replace("6 5 4", "6 5"), bytes(240), r"DimSize must be 3 finite numbers"),

@@ -61,7 +61,13 @@ def test04_distance_capped():
     occupied[0, 0, 0] = True
     mins = np.where(occupied, 0.0, 5.0).astype(np.float32)
     dist = empty_distance(mins, mins + 1, 0.5, cap=10)
-    assert dist[0, 0, :12].tolist() == list(range(10)) + [10, 10]
+    # exact up to EXACT_DISTANCE (8), a lower bound from the coarse grid beyond it
+    # (true distance x: at least 4 * floor(x / 4) - 3), capped
+    from isomitsuba.traversal.macrocell import EXACT_DISTANCE
+    assert dist[0, 0, :EXACT_DISTANCE + 1].tolist() == list(range(EXACT_DISTANCE + 1))
+    x = np.arange(80)
+    assert np.all(dist[0, 0] <= np.minimum(x, 10))
+    assert np.all(dist[0, 0] >= np.minimum(np.maximum(4 * (x // 4) - 3, 0), 10))
     assert dist.max() == 10
 
 

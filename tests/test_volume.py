@@ -117,7 +117,7 @@ def test07_den_good_both_byte_orders(tmp_path, order, magic):
     raw = path.read_bytes()
     assert raw[:2] == magic and len(raw) == 62 + 4 * 5 * 6
     v = read_den(path)
-    assert v.data.shape == (4, 5, 6) and v.data.dtype == np.float32
+    assert v.data.shape == (4, 5, 6) and v.data.dtype == np.uint8  # kept as read
     np.testing.assert_array_equal(v.data, ramp())
     assert v.spacing == (1.0, 1.0, 1.0) and v.origin == (0.0, 0.0, 0.0)
 
@@ -386,9 +386,9 @@ def test27_npy_absurd_shape_refused_from_header(tmp_path):
     head = raw[:128].replace(b"(4, 5, 6), }", b"(100000, 100000, 100000), }")
     head = head[:n - 1].rstrip(b" ").ljust(n - 1) + b"\n"
     path.write_bytes(head + raw[128:])
-    with pytest.raises(VolumeDataError, match=r"volume of 1000000000000000 samples \(shape "
-                                              r"\(100000, 100000, 100000\)\) exceeds the "
-                                              r"limit of 1073741824"):
+    with pytest.raises(VolumeDataError, match=r"\.npy shape \(100000, 100000, 100000\) "
+                                              r"give 1000000000000000 samples, more than "
+                                              r"fit in memory"):
         read_npy(path)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from isomitsuba.errors import ParameterError, VolumeDataError, VolumeFormatError
-from isomitsuba.volume import MAX_SAMPLES, MissingReaderError, Volume, read_volume
+from isomitsuba.volume import MissingReaderError, Volume, read_volume
 from isomitsuba.volume.dicom import read_dicom, write_dicom_series
 from isomitsuba.volume.nifti import read_nifti, write_nifti
 from isomitsuba.volume.nrrd import read_nrrd
@@ -97,7 +97,7 @@ def test01_grid_to_object_axis_aligned():
     v = Volume(ramp(), spacing=(0.5, 2, 3), origin=(1, 2, 3))
     expected = np.array([[0.5, 0, 0, 1], [0, 2, 0, 2], [0, 0, 3, 3], [0, 0, 0, 1]])
     np.testing.assert_array_equal(v.grid_to_object(), expected)
-    assert v.to_object is None and Volume.MAX_SAMPLES == MAX_SAMPLES
+    assert v.to_object is None
     # An axis-aligned affine is stored as spacing / origin: both forms alike
     w = Volume(ramp(), to_object=expected)
     assert w.to_object is None and w.spacing == (0.5, 2.0, 3.0) and w.origin == (1, 2, 3)
@@ -219,8 +219,9 @@ def test11_raw_absurd_dimensions_refused_before_allocating(tmp_path):
     err, peak = peak_bytes(read_volume, path)
     assert isinstance(err, VolumeDataError) and peak < SMALL
     assert re.search(r"raw dimensions \(2147483648, 2147483648, 2147483648\) \(X, Y, Z\) "
-                     r"give 9903520314283042199192993792 samples, more than the limit of "
-                     r"1073741824", str(err))
+                     r"give 9903520314283042199192993792 samples, more than fit in memory: "
+                     r"they need \d+ bytes .* 8589934592 bytes \(8 GiB\) are available",
+                     str(err))
     path = tmp_path / "big_1024x1024x1023_uint8.raw"  # within the limit: file size decides
     path.write_bytes(bytes(64))
     err, peak = peak_bytes(read_volume, path)
@@ -349,7 +350,7 @@ def test18_nrrd_absurd_sizes_refused_before_allocating(tmp_path, encoding):
     path.write_bytes(raw.replace(b"sizes: 6 5 4", b"sizes: 2147483648 2147483648 2147483648"))
     err, peak = peak_bytes(read_volume, path)
     assert isinstance(err, VolumeDataError) and peak < SMALL, (err, peak)
-    assert "give 9903520314283042199192993792 samples, more than the limit" in str(err)
+    assert "give 9903520314283042199192993792 samples, more than fit in memory" in str(err)
     path.write_bytes(raw.replace(b"sizes: 6 5 4", b"sizes: 1024 1024 512"))  # < limit
     err, peak = peak_bytes(read_volume, path)
     assert isinstance(err, VolumeFormatError) and peak < SMALL, (err, peak)
@@ -489,7 +490,7 @@ def test25_nifti2_absurd_dims(tmp_path):
     path.write_bytes(bytes(lie))
     err, peak = peak_bytes(read_volume, path)
     assert isinstance(err, VolumeDataError) and peak < SMALL, (err, peak)
-    assert "more than the limit of 1073741824" in str(err)
+    assert "more than fit in memory" in str(err)
 
 
 @needs("nibabel")

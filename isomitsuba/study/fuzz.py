@@ -38,6 +38,7 @@ from hypothesis import strategies as st
 
 from ..errors import IsoError
 from ..volume import Volume, read_volume
+from ..volume.volume import STORED_DTYPES
 
 EXAMPLES = 100           # per target in the default suite
 DEADLINE_MS = 1000       # hypothesis deadline per example (tracemalloc slows things)
@@ -345,7 +346,8 @@ def check_mutant(target: Target, workdir: Path, blob: bytes) -> None:
         assert result.data.nbytes <= limit, (
             f"{target.name}: {result.data.nbytes} bytes of samples from {inputs} bytes "
             f"of input (limit {limit})")
-        assert result.data.dtype == np.float32 and np.isfinite(result.data).all()
+        assert result.data.dtype.name in STORED_DTYPES and result.data.dtype.isnative
+        assert np.isfinite(result.data).all()
 
 
 def fuzz(target: Target, workdir: Path, examples: int, *, derandomize: bool = True,

@@ -36,23 +36,39 @@ def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray
     """Per-brick (min, max) of a node grid ``values`` (Z, Y, X).
 
     Returns two float32 arrays of shape ``(Mz, My, Mx)`` with ``M = ceil(cells / brick)``
-    per axis; bricks beyond the last cell take the border values (edge padding), which
-    the traversal never visits anyway.
+    per axis; a last brick that reaches beyond the last cell takes the nodes there are
+    (as edge padding would). O(samples), vectorized: one axis at a time (Z first, so each
+    pass reads a smaller array), each ``brick`` elementwise min / max of strided views
+    of the samples in their own type (no float32 copy of the volume); float32 at the end, exact for every
+    stored type.
     """
     if brick < 1:
         raise ValueError(f"brick size must be >= 1, got {brick}")
-    lo = hi = np.asarray(values, dtype=np.float32)
+    lo = hi = np.asarray(values)
     for axis in range(3):
-        cells = values.shape[axis] - 1
-        m = -(-cells // brick)
-        pad = [(0, 0)] * 3
-        pad[axis] = (0, m * brick + 1 - values.shape[axis])
-        lo, hi = np.pad(lo, pad, mode="edge"), np.pad(hi, pad, mode="edge")
-        # Reduce the brick + 1 nodes of every brick along this axis
-        take = lambda a, o: np.take(a, np.arange(m) * brick + o, axis=axis)
-        lo = np.minimum.reduce([take(lo, o) for o in range(brick + 1)])
-        hi = np.maximum.reduce([take(hi, o) for o in range(brick + 1)])
-    return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+        lo = _reduce_bricks(lo, axis, brick, np.minimum)
+        hi = _reduce_bricks(hi, axis, brick, np.maximum)
+    return (np.ascontiguousarray(lo, dtype=np.float32),
+            np.ascontiguousarray(hi, dtype=np.float32))
+
+
+def _reduce_bricks(a: np.ndarray, axis: int, brick: int, op) -> np.ndarray:
+    """``op`` (np.minimum / np.maximum) over the ``brick + 1`` nodes of every brick
+    along ``axis`` (bricks share their boundary nodes; the last one may be shorter)."""
+    a = np.moveaxis(a, axis, 0)
+    nodes = a.shape[0]
+    full = (nodes - 1) // brick                   # bricks with all brick + 1 nodes
+    parts = []
+    if full:
+        # node offset o of every full brick: a strided view; brick + 1 elementwise ops
+        out = op(a[0:full * brick:brick], a[1:full * brick + 1:brick])
+        for o in range(2, brick + 1):
+            op(out, a[o:full * brick + 1:brick], out=out)
+        parts.append(out)
+    if full * brick < nodes - 1:                  # a last, shorter brick
+        parts.append(op.reduce(a[full * brick:], axis=0)[None])
+    out = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    return np.moveaxis(out, 0, axis)
 
 
 def occupied_box(mins: np.ndarray, maxs: np.ndarray, iso: float, brick: int,
@@ -80,15 +96,50 @@ MAX_DISTANCE = 32
 def empty_distance(mins: np.ndarray, maxs: np.ndarray, iso: float,
                    cap: int = MAX_DISTANCE) -> np.ndarray:
     """Chebyshev distance (in bricks, capped at ``cap``) from every brick to the nearest
-    brick whose ``[min, max]`` contains ``iso``; 0 for those bricks. uint8, same shape.
+    brick whose ``[min, max]`` contains ``iso``, as a safe lower bound; 0 for those
+    bricks. uint8, same shape. Work proportional to the number of bricks (vectorized
+    numpy on the iso-independent min-max bricks, never on the samples)."""
+    return chebyshev_distance((mins <= iso) & (maxs >= iso), cap)
 
-    Exact, by repeated 3x3x3 dilation of the occupied set (separable, in place, one
-    pass per axis): a brick's distance is the number of dilations it takes to reach it.
+
+# Distances up to this are exact; beyond it a coarser grid of COARSEN^3 bricks gives
+# a lower bound (chebyshev_distance)
+EXACT_DISTANCE = 8
+COARSEN = 4
+
+
+def chebyshev_distance(reach: np.ndarray, cap: int) -> np.ndarray:
+    """uint8 lower bound on the Chebyshev distance of every brick to the nearest True
+    one of ``reach`` (0 there), capped at ``cap``; exact up to :data:`EXACT_DISTANCE`.
+
+    Exact part: repeated 3x3x3 dilations (separable, in place, one pass per axis): a
+    brick's distance is the number of dilations it takes to reach it. Beyond it, the
+    same on the grid coarsened by :data:`COARSEN` (a coarse brick holds the surface
+    where any of its bricks does): a brick in a coarse brick at coarse distance ``Dc``
+    is at least ``COARSEN * Dc - (COARSEN - 1)`` bricks from every occupied one. So
+    the iso-value rebuild costs ~EXACT_DISTANCE passes over the bricks, not ``cap``.
     """
-    reach = (mins <= iso) & (maxs >= iso)
-    dist = (~reach).astype(np.uint8)
     if not reach.any():
         return np.full(reach.shape, cap, dtype=np.uint8)
+    exact = min(cap, EXACT_DISTANCE)
+    dist = _dilation_distance(reach.copy(), exact)
+    if cap <= exact or max(reach.shape) <= COARSEN:
+        return dist
+    # ---- The coarse lower bound, for distances beyond the exact ones
+    pad = [(0, -n % COARSEN) for n in reach.shape]
+    coarse = np.pad(reach, pad).reshape(
+        [m for n in reach.shape for m in (-(-n // COARSEN), COARSEN)]).any(axis=(1, 3, 5))
+    dc = chebyshev_distance(coarse, -(-(cap + COARSEN - 1) // COARSEN)).astype(np.int16)
+    bound = np.maximum(COARSEN * dc - (COARSEN - 1), 0)
+    for axis, n in enumerate(reach.shape):
+        bound = np.repeat(bound, COARSEN, axis=axis)[(slice(None),) * axis + (slice(n),)]
+    return np.minimum(np.maximum(dist, bound), cap).astype(np.uint8)
+
+
+def _dilation_distance(reach: np.ndarray, cap: int) -> np.ndarray:
+    """Exact Chebyshev distance to the True bricks of ``reach`` (modified in place),
+    capped at ``cap``, by ``cap - 1`` dilations at most."""
+    dist = (~reach).astype(np.uint8)
     for _ in range(1, cap):
         if reach.all():
             break

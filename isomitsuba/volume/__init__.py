@@ -6,8 +6,8 @@ raw dumps, and -- with their optional extras -- NRRD (``isomitsuba[nrrd]``), NIf
 libraries are imported only when such a file is read.
 """
 
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits, memory_available
 from .readers import FORMATS, OPTIONS, READERS, MissingReaderError, format_of, read_volume
 
-__all__ = ["Volume", "MAX_SAMPLES", "read_volume", "format_of", "READERS", "FORMATS",
+__all__ = ["Volume", "check_fits", "memory_available", "read_volume", "format_of", "READERS", "FORMATS",
            "OPTIONS", "MissingReaderError"]

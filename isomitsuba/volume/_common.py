@@ -16,7 +16,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits
 
 # Decompressed data are produced in chunks of at most this many bytes.
 _CHUNK = 1 << 20
@@ -41,9 +41,11 @@ def require(module: str, *, package: str, extra: str, what: str, action="reading
         ) from e
 
 
-def check_samples(path, shape, what: str, axes: str = "X, Y, Z") -> int:
-    """Refuse a shape with a non-positive axis or more than MAX_SAMPLES samples; return
-    the number of samples. ``axes`` names the order of ``shape`` in messages.
+def check_samples(path, shape, what: str, axes: str = "X, Y, Z", itemsize: int = 4) -> int:
+    """Refuse a shape with a non-positive axis, or one whose samples (``itemsize``
+    bytes each as read) cannot fit in memory (:func:`~.volume.check_fits`: the bytes
+    needed and available are named); return the number of samples. ``axes`` names the
+    order of ``shape`` in messages.
 
     Python integers throughout: no overflow, whatever the header claims.
     """
@@ -55,10 +57,7 @@ def check_samples(path, shape, what: str, axes: str = "X, Y, Z") -> int:
     count = 1
     for n in shape:
         count *= n
-    if count > MAX_SAMPLES:
-        raise VolumeDataError(
-            f"{path}: {what} dimensions {shape} ({axes}) give {count} samples, more "
-            f"than the limit of {MAX_SAMPLES}; crop or downsample it first")
+    check_fits(count, itemsize, f"{path}: {what} dimensions {shape} ({axes})")
     return count
 
 

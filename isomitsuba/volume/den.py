@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import make_volume
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits
 
 HEADER_SIZE = 62
 MAGIC = 1
@@ -90,10 +90,7 @@ def read_den(path: str | os.PathLike, *, nan=None) -> Volume:
                 f"{path}: .den file has {size - expected_size} trailing bytes: expected "
                 f"{expected_size} bytes ({HEADER_SIZE} header + {map_length} data), "
                 f"found {size}")
-        if map_length > MAX_SAMPLES:
-            raise VolumeDataError(
-                f"{path}: volume of {map_length} samples exceeds the limit of "
-                f"{MAX_SAMPLES}; crop or downsample it first")
+        check_fits(map_length, 1, f"{path}: .den dimensions")
 
         # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
         data = np.fromfile(f, dtype=np.uint8, count=map_length)

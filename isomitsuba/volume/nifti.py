@@ -18,7 +18,7 @@ axis, refused unless ``channel`` selects one entry.
 Hostile input: only the fixed-size header goes through nibabel (header extensions are
 skipped, never parsed); ``vox_offset + data size`` must equal the file size before any
 data is read. ``.nii.gz`` files are decompressed here, never past that size, so a
-compression bomb stops at the header's claim (itself bounded by ``MAX_SAMPLES``).
+compression bomb stops at the header's claim (itself bounded by the memory available, ``check_fits``).
 """
 
 from __future__ import annotations

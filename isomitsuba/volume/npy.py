@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import drop_size1, make_volume
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits
 
 MAGIC = np.lib.format.MAGIC_PREFIX
 # Format 3.0 differs from 2.0 only in header text encoding (utf-8 vs latin-1).
@@ -69,10 +69,7 @@ def check_header(path, shape, dtype) -> tuple[int, ...]:
             f"{path}: invalid .npy shape {shape}: expected non-negative dimensions")
     spatial = drop_size1(path, shape, "array in (Z, Y, X) order")
     count = int(np.prod(shape, dtype=object))  # exact: no int64 overflow
-    if count > MAX_SAMPLES:
-        raise VolumeDataError(
-            f"{path}: volume of {count} samples (shape {shape}) exceeds the limit of "
-            f"{MAX_SAMPLES}; crop or downsample it first")
+    check_fits(count, dtype.itemsize, f"{path}: .npy shape {shape}")
     return spatial
 
 

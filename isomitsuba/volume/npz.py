@@ -2,7 +2,7 @@
 
 Without ``:name`` the archive must hold exactly one array (else the error lists them).
 Each member is a ``.npy`` file: its header is checked as :mod:`.npy` checks one
-(numeric dtype, at most ``MAX_SAMPLES`` samples, size-1 axes beyond three dropped), and
+(numeric dtype, samples that fit in memory (``check_fits``), size-1 axes beyond three dropped), and
 the member's stored size must be able to hold what the header claims (byte for byte,
 or deflate's bound of 1032:1 for compressed members) before its data are decompressed.
 Tensor order (Z, Y, X); no geometry (``spacing`` / ``origin`` options, else 1 and 0).

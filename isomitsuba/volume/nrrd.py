@@ -262,7 +262,8 @@ def read_nrrd(path: str | os.PathLike, *, channel: int | None = None,
         # ---------------- Shape and geometry, before any data
         spatial = _spatial_axes(path, header, dim)
         shape_xyz = tuple(int(sizes[a]) for a in spatial)
-        count = check_samples(path, sizes, "NRRD", axes="file order, fastest first")
+        count = check_samples(path, sizes, "NRRD", axes="file order, fastest first",
+                              itemsize=dtype.itemsize)
         n_bytes = count * dtype.itemsize
         to_object = _grid_to_object(path, header, spatial, sizes)
         if dim == 4:  # the channel is checked before reading too

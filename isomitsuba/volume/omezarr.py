@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import MissingReaderError
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits
 
 FORMAT_NAMES = ("Zarr",)           # its name in the registry (readers.FORMATS)
 METADATA = (".zarray", ".zgroup", "zarr.json")
@@ -196,11 +196,11 @@ def read_zarr(path: str | os.PathLike, *, level=None, memory=None, nan=None) -> 
     value of NaN / inf samples, as for every reader; default: refused)."""
     source = open_zarr(path, level=level, memory=memory)
     count = int(np.prod(source.array.shape))
-    if count > MAX_SAMPLES:
-        raise VolumeDataError(
-            f"{path}: level {source.level} has {count} samples, more than the limit of "
-            f"{MAX_SAMPLES} for one process: choose a coarser level (level= or memory=) "
-            f"or render it distributed (isomitsuba render --bricks)")
+    try:
+        check_fits(count, source.array.dtype.itemsize, f"{path}: level {source.level}")
+    except VolumeDataError as e:
+        raise VolumeDataError(f"{e}; or choose a coarser level (level= or memory=) or "
+                              f"render it distributed (isomitsuba render --bricks)") from e
     try:
         return Volume(np.asarray(source.array.compute()), spacing=source.spacing,
                       origin=source.origin, nan=nan)

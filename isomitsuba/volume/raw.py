@@ -99,7 +99,7 @@ def read_raw(path: str | os.PathLike, dims=None, dtype=None, byteorder: str = "<
         dt = dt.newbyteorder(_BYTEORDERS[byteorder])
 
     # ---------------- Size, before reading
-    count = check_samples(path, shape_xyz, "raw")
+    count = check_samples(path, shape_xyz, "raw", itemsize=dt.itemsize)
     size = regular_file_size(path)
     check_size(path, expected=count * dt.itemsize, found=size,
                what=f"raw file for {shape_xyz} (X, Y, Z) {dt.name} samples")

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import make_volume
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits
 
 HEADER_SIZE = 48
 MAGIC = b"VOL"
@@ -106,10 +106,7 @@ def read_vol(path: str | os.PathLike, *, nan=None) -> Volume:
             raise VolumeFormatError(
                 f"{path}: .vol file has {found - expected} bytes of extra data: expected "
                 f"{expected} data bytes for {(nx, ny, nz)} float32 samples, found {found}")
-        if count > MAX_SAMPLES:
-            raise VolumeDataError(
-                f"{path}: volume of {count} samples exceeds the limit of {MAX_SAMPLES}; "
-                f"crop or downsample it first")
+        check_fits(count, 4, f"{path}: .vol dimensions {(nx, ny, nz)}")
         spacing, origin = _spacing_origin(path, bbox, (nx, ny, nz))
 
         # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape

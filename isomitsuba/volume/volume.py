@@ -2,8 +2,14 @@
 
 Conventions (used everywhere in isomitsuba, converted only at boundaries):
 
-- ``data`` is a C-contiguous ``float32`` array in *tensor order* ``(Z, Y, X)``: x varies
-  fastest in memory, as in VolPack ``.den``, Mitsuba ``.vol`` and Dr.Jit tensors.
+- ``data`` is a C-contiguous array in *tensor order* ``(Z, Y, X)``: x varies fastest in
+  memory, as in VolPack ``.den``, Mitsuba ``.vol`` and Dr.Jit tensors. Samples are kept
+  as read when their type is one of :data:`STORED_DTYPES` (uint8, int8, uint16, int16,
+  float16, float32; native byte order), so an 8-bit MRI takes one byte per sample; any
+  other type is converted to float32 (float64: rounded to the nearest float32, a
+  relative loss of at most 2^-24, values beyond float32's range become +-inf; 32/64-bit
+  integers beyond 2^24 in magnitude lose their low bits; bool becomes 0 / 1). The grid
+  store widens them to float32 in registers (:mod:`isomitsuba.grid`), exactly.
 - ``spacing`` and ``origin`` are in *point order* ``(X, Y, Z)``, world units.
 - Samples are **node-centred**: ``data[k, j, i]`` lies at ``origin + (i, j, k) * spacing``.
   A grid of ``nx`` samples along x spans ``(nx - 1) * spacing[0]`` and has ``nx - 1``
@@ -28,19 +34,69 @@ Placement (grid space -> object space), :meth:`Volume.grid_to_object`:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
 
 import numpy as np
 
 from ..errors import ParameterError, VolumeDataError
 
-# Refuse volumes beyond this many samples before allocating (4 GiB of float32).
-MAX_SAMPLES = 1 << 30
+# Bytes per sample of what the shape builds beside the samples (macrocell and clip-box
+# min-max bricks of 2^3 cells: 2 float32 per 8 samples, and one distance byte per brick)
+ACCELERATION_BYTES_PER_SAMPLE = 1.125
+# Environment variable that overrides the memory a volume may take (bytes), e.g. to
+# refuse early on a shared machine; default: MemAvailable of /proc/meminfo
+MEMORY_ENV = "ISOMITSUBA_MEMORY"
+# Sample types kept as read (the grid store gathers them in their own type); any other
+# is converted to float32
+STORED_DTYPES = ("uint8", "int8", "uint16", "int16", "float16", "float32")
 # A to_object whose axes are closer to coplanar than this (|det| / product of the
 # column lengths, 1 for orthogonal axes) is refused: rays could not be mapped into it.
 MIN_AXIS_INDEPENDENCE = 1e-6
 # Named object-space frames (Volume.frame); None: the file names none
 FRAMES = (None, "RAS")
+
+
+def memory_available() -> int | None:
+    """Bytes of memory a volume may take: ``$ISOMITSUBA_MEMORY`` if set, else the
+    kernel's estimate of available memory (``MemAvailable``), else None (unknown)."""
+    import os
+    if os.environ.get(MEMORY_ENV):
+        return int(float(os.environ[MEMORY_ENV]))
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_fits(count: int, itemsize: int, what: str) -> None:
+    """Refuse, before anything is allocated, a volume of ``count`` samples of
+    ``itemsize`` bytes (as read) that cannot fit in memory with its acceleration
+    structures (:data:`ACCELERATION_BYTES_PER_SAMPLE`; types the volume converts to
+    float32 add 4 bytes). ``what`` starts the message (``"x.raw: raw dimensions ..."``).
+    Python integers: no overflow, whatever a header claims."""
+    stored = itemsize if itemsize in (1, 2) else 4
+    per_sample = itemsize + (0 if itemsize <= 4 else stored) + ACCELERATION_BYTES_PER_SAMPLE
+    needed = int(count * per_sample)
+    available = memory_available()
+    if available is not None and needed > available:
+        raise VolumeDataError(
+            f"{what} give {count} samples, more than fit in memory: they need {needed} "
+            f"bytes ({needed / 2**30:.3g} GiB: {itemsize} per sample as read + "
+            f"{per_sample - itemsize:g} for the conversion and acceleration structures), "
+            f"{available} bytes ({available / 2**30:.3g} GiB) are available"
+            f"{' ($' + MEMORY_ENV + ')' if _env_memory() else ''}; crop or downsample it "
+            f"first")
+
+
+def _env_memory() -> bool:
+    import os
+    return bool(os.environ.get(MEMORY_ENV))
 
 
 def _triple(name: str, value, *, positive: bool) -> tuple[float, float, float]:
@@ -113,7 +169,9 @@ class Volume:
     Parameters
     ----------
     data : array_like, shape (nz, ny, nx)
-        Samples in tensor order (Z, Y, X); converted to C-contiguous float32.
+        Samples in tensor order (Z, Y, X); kept in their own type if it is one of
+        :data:`STORED_DTYPES` (C-contiguous, native byte order), else converted to
+        float32 (see the module docstring for the loss).
     spacing : float or (sx, sy, sz), optional
         Distance between neighbouring nodes along X, Y, Z (world units). Default 1, or
         derived from ``to_object`` when that is given.
@@ -134,7 +192,7 @@ class Volume:
         Default None: such samples are refused (:class:`NonFiniteError`).
 
     Outcomes for awkward data (see ``docs/volumes.md``): NaN/inf samples, fewer than 2
-    samples along an axis, more than :attr:`MAX_SAMPLES` samples are refused
+    samples along an axis are refused
     (:class:`VolumeDataError`); a constant volume is a valid ``Volume``, but
     :meth:`check_iso` refuses every iso-value for it (no surface exists).
     """
@@ -147,10 +205,8 @@ class Volume:
     nan: float | str | None = None
     #: How many samples were NaN or +-inf in the input (replaced by ``nan``)
     nonfinite: int = field(default=0, init=False)
-    #: The samples' type before the conversion to float32 (e.g. ``"uint8"``)
+    #: The samples' type as given (e.g. ``">u2"``, ``"float64"``), before any conversion
     source_dtype: str = field(default="float32", init=False)
-
-    MAX_SAMPLES: ClassVar[int] = MAX_SAMPLES
 
     def __post_init__(self):
         arr = np.asarray(self.data)
@@ -162,17 +218,16 @@ class Volume:
             raise VolumeDataError(
                 f"volume needs at least 2 samples along every axis (one cell), got shape "
                 f"(Z, Y, X) = {arr.shape}")
-        if arr.size > MAX_SAMPLES:
-            raise VolumeDataError(
-                f"volume of {arr.size} samples exceeds the limit of {MAX_SAMPLES}")
         if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
             raise VolumeDataError(f"volume data must be numeric, got dtype {arr.dtype}")
         if np.iscomplexobj(arr):
             raise VolumeDataError(f"volume data must be real, got dtype {arr.dtype}")
         object.__setattr__(self, "source_dtype", str(arr.dtype))
+        stored = arr.dtype.newbyteorder("=") if arr.dtype.name in STORED_DTYPES \
+            else np.dtype(np.float32)
         with np.errstate(over="ignore"):  # float64 beyond float32's range -> inf, below
-            arr = np.ascontiguousarray(arr, dtype=np.float32)
-        bad = ~np.isfinite(arr)
+            arr = np.ascontiguousarray(arr, dtype=stored)
+        bad = ~np.isfinite(arr) if arr.dtype.kind == "f" else np.zeros((1, 1, 1), bool)
         if bad.any():
             k, j, i = np.argwhere(bad)[0]
             if self.nan is None:
@@ -191,9 +246,11 @@ class Volume:
                     fill = float(self.nan)
                 except (TypeError, ValueError):
                     fill = float("nan")
-            if not np.isfinite(np.float32(fill)):
-                raise VolumeDataError(f"nan must be a finite float32 value or 'min', got "
-                                      f"{self.nan!r}")
+            with np.errstate(over="ignore"):
+                finite = np.isfinite(arr.dtype.type(fill))
+            if not finite:
+                raise VolumeDataError(f"nan must be a finite {arr.dtype} value or 'min', "
+                                      f"got {self.nan!r}")
             object.__setattr__(self, "nan", fill)
             arr = arr.copy()  # never the caller's array
             arr[bad] = fill

@@ -1,0 +1,178 @@
+"""Volumes at users' sizes (issue 12, item 3): the refusal of volumes that cannot fit
+(the bytes needed and available, before anything is allocated, instead of a fixed
+sample cap), the O(samples) min-max build and the per-brick iso-value rebuild (exact
+against brute force), and no kernel recompiled on an iso-value change at 512^3."""
+
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from isomitsuba.errors import VolumeDataError
+from isomitsuba.study.rays import parallel_rays
+from isomitsuba.traversal.macrocell import (COARSEN, EXACT_DISTANCE, brick_minmax,
+                                            chebyshev_distance, empty_distance)
+from isomitsuba.volume import memory_available, read_volume
+
+
+# ------------------------------------------------------------------ refusal ------------
+
+def test01_refusal_names_bytes_needed_and_available(tmp_path, monkeypatch):
+    """A 2048^3 uint16 raw file (16 GiB of samples; the header alone claims it) with
+    8 GiB available: refused before reading, the message names the bytes needed
+    (2^33 samples x (2 + 1.125) bytes) and available; < 1 MiB allocated."""
+    monkeypatch.setenv("ISOMITSUBA_MEMORY", str(8 << 30))
+    path = tmp_path / "ct_2048x2048x2048_uint16.raw"
+    path.write_bytes(bytes(64))
+    tracemalloc.start()
+    try:
+        with pytest.raises(VolumeDataError) as err:
+            read_volume(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    msg = str(err.value)
+    print(msg)
+    assert "give 8589934592 samples, more than fit in memory" in msg
+    assert f"they need {int(2 ** 33 * 3.125)} bytes (25 GiB" in msg
+    assert "8589934592 bytes (8 GiB) are available ($ISOMITSUBA_MEMORY)" in msg
+    assert "\n" not in msg and peak < 1 << 20
+
+
+def test02_the_memory_available_decides(tmp_path, monkeypatch):
+    """Not a fixed sample cap: with 1 MiB available a 64^3 uint8 raw (262144 samples,
+    557056 bytes with its bricks) is read and a 128^3 one refused; float64 samples
+    count their float32 copy too; without the override, MemAvailable decides."""
+    for n in (64, 128):
+        (tmp_path / f"v_{n}x{n}x{n}_uint8.raw").write_bytes(bytes(n ** 3))
+    (tmp_path / "w_40x40x40_float64.raw").write_bytes(bytes(8 * 40 ** 3))
+    monkeypatch.setenv("ISOMITSUBA_MEMORY", str(1 << 20))
+    assert read_volume(tmp_path / "v_64x64x64_uint8.raw").data.dtype == np.uint8
+    with pytest.raises(VolumeDataError, match=r"need 4456448 bytes .* 1048576 bytes"):
+        read_volume(tmp_path / "v_128x128x128_uint8.raw")
+    # 64000 samples x (8 + 4 + 1.125) = 840000 bytes: fits; at 800000 it does not
+    read_volume(tmp_path / "w_40x40x40_float64.raw")
+    monkeypatch.setenv("ISOMITSUBA_MEMORY", "800000")
+    with pytest.raises(VolumeDataError, match=r"need 840000 bytes"):
+        read_volume(tmp_path / "w_40x40x40_float64.raw")
+    monkeypatch.delenv("ISOMITSUBA_MEMORY")
+    assert memory_available() > 64 << 20
+
+
+# ------------------------------------------------------------------ build, rebuild -----
+
+def brute_minmax(v, b):
+    m = [-(-(n - 1) // b) for n in v.shape]
+    lo, hi = np.empty(m, np.float32), np.empty(m, np.float32)
+    for k in range(m[0]):
+        for j in range(m[1]):
+            for i in range(m[2]):
+                block = v[k * b:(k + 1) * b + 1, j * b:(j + 1) * b + 1, i * b:(i + 1) * b + 1]
+                lo[k, j, i], hi[k, j, i] = block.min(), block.max()
+    return lo, hi
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "int16", "float16", "float32"])
+def test03_brick_minmax_exact(dtype):
+    """The vectorized build equals the brute-force min / max over each brick's nodes
+    (boundary nodes shared, a shorter last brick), in every stored type."""
+    rng = np.random.default_rng(1)
+    for shape in [(2, 2, 2), (9, 6, 13), (17, 16, 5)]:
+        v = (rng.random(shape) * 200 - (100 if dtype[0] in "if" else 0)).astype(dtype)
+        for b in (1, 2, 4, 8):
+            lo, hi = brick_minmax(v, b)
+            rlo, rhi = brute_minmax(v, b)
+            assert lo.dtype == np.float32
+            assert np.array_equal(lo, rlo) and np.array_equal(hi, rhi), (shape, b)
+
+
+def brute_chebyshev(reach, cap):
+    occ = np.argwhere(reach)
+    idx = np.indices(reach.shape).reshape(3, -1).T
+    d = np.abs(idx[:, None, :] - occ[None, :, :]).max(axis=2).min(axis=1)
+    return np.minimum(d, cap).reshape(reach.shape)
+
+
+def test04_rebuild_distance_is_a_safe_lower_bound():
+    """The per-iso distance: exact up to EXACT_DISTANCE, never above the true
+    Chebyshev distance (a larger one would leap over the surface), and at least the
+    coarse bound beyond: within 2 (COARSEN - 1) bricks of the truth."""
+    rng = np.random.default_rng(2)
+    for shape, p in [((30, 41, 37), 0.001), ((64, 20, 48), 0.0003), ((16, 16, 16), 0.02)]:
+        reach = rng.random(shape) < p
+        reach[0, 0, 0] = True
+        d = chebyshev_distance(reach.copy(), 32).astype(int)
+        ref = brute_chebyshev(reach, 32)
+        assert np.all(d <= ref)
+        assert np.array_equal(np.minimum(d, EXACT_DISTANCE), np.minimum(ref, EXACT_DISTANCE))
+        assert np.all(ref - d <= 2 * (COARSEN - 1)), (ref - d).max()
+    mins = np.zeros((4, 4, 4), np.float32)
+    assert np.all(empty_distance(mins, mins + 1, 2.0) == 32)      # no surface
+
+
+# ------------------------------------------------------------------ 512^3 --------------
+
+def gyroid_ball(n, dtype=np.uint8):
+    """A gyroid clipped to a ball, n^3 nodes, quantized to 0..200 (uint8), built a
+    slab at a time (no float64 volume)."""
+    out = np.empty((n, n, n), dtype)
+    g = np.linspace(-1, 1, n, dtype=np.float32)
+    y, x = np.meshgrid(g, g, indexing="ij")
+    k = np.float32(12.0)
+    for z0 in range(0, n, 32):
+        z = g[z0:z0 + 32, None, None]
+        f = (np.sin(k * x) * np.cos(k * y) + np.sin(k * y) * np.cos(k * z)
+             + np.sin(k * z) * np.cos(k * x))
+        f = np.where(x * x + y * y + z * z < 0.8, f, -1.6)
+        out[z0:z0 + 32] = np.round((f + 1.6) * 62.5).astype(dtype)
+    return out
+
+
+def jit_kernels(dr):
+    return [(k["hash"], bool(k["cache_hit"]))
+            for k in dr.kernel_history()
+            if k["backend"] == dr.JitBackend.LLVM and k["type"] == dr.KernelType.JIT]
+
+
+@pytest.mark.slow
+def test05_no_recompiles_on_iso_change_512(mi, dr):
+    """512^3 uint8 (128 MiB, one byte per sample on the device): three iso-value changes,
+    each followed by a trace of 128^2 rays, launch only kernels the first trace
+    compiled (0 recompiles); the hits change with the iso-value."""
+    from isomitsuba.shape import IsoSurface
+    n = 512
+    t = time.perf_counter()
+    v = gyroid_ball(n)
+    t_field = time.perf_counter() - t
+    t = time.perf_counter()
+    shape = IsoSurface(v, iso=100.5)
+    t_build = time.perf_counter() - t
+    assert shape._grid.dtype == "uint8" and dr.width(shape._grid.values) == n ** 3
+    o, d = parallel_rays(60, 450, 128, [0.05, 0.03, 1.0], -20.0)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    flag = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        # The first launch in a process compiles a kernel that differs from all later
+        # ones (identical IR; some state initialised lazily on first use), whatever the
+        # iso-value: a second trace at the same iso-value gives the process's kernel
+        shape.ray_intersect_preliminary(ray).t.numpy()
+        dr.kernel_history()
+        t0 = np.array(shape.ray_intersect_preliminary(ray).t)
+        first = {h for h, _ in jit_kernels(dr)}
+        times, ts = [], [t0]
+        for iso in (60.5, 130.5, 100.25):
+            t = time.perf_counter()
+            shape.set_iso(iso)
+            times.append(time.perf_counter() - t)
+            ts.append(np.array(shape.ray_intersect_preliminary(ray).t))
+        later = jit_kernels(dr)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, flag)
+    print(f"512^3 uint8: field {t_field:.2f} s, build {t_build:.2f} s, set_iso "
+          + ", ".join(f"{s * 1e3:.0f}" for s in times) + " ms (machine under load)")
+    assert first and later
+    assert [h for h, _ in later if h not in first] == []
+    assert np.isfinite(ts[0]).sum() > 5000
+    assert not np.array_equal(ts[0], ts[1]) and not np.array_equal(ts[1], ts[2])
