@@ -74,7 +74,7 @@ directly (no triangle mesh in between).
      - integer
      - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
        cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
-       (Default: 2, the fastest on BrainSmall in ``scripts/bench_core.py``)
+       (Default: 2, chosen in ``docs/results-core.md``)
    * - depth
      - integer
      - ``octree`` only: levels below the root, nodes of 2^depth ... 2 cells. (Default: 4)

@@ -17,8 +17,6 @@ import argparse
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import ParameterError
 
 CLUSTER_HELP = ("Dask cluster: 'local' (one worker process per core, the default), "
@@ -82,10 +80,22 @@ def add_render_options(render):
                    help="split each iso-surface's volume into X x Y x Z bricks traced on "
                         "the cluster, hits composited here (one sensor, one pass)")
     g.add_argument("--cluster", default=None, help=CLUSTER_HELP + " (with --bricks)")
-    g.add_argument("--level", type=int, default=None,
-                   help="Zarr / OME-Zarr pyramid level (with --bricks; default 0)")
-    g.add_argument("--memory", default=None, metavar="BYTES",
-                   help="pick the finest Zarr level whose float32 samples fit, e.g. 2GiB")
+    add_zarr_options(g, " (with --bricks)")
+
+
+def add_zarr_options(parser, when=""):
+    """``--level`` and ``--memory``: which pyramid level of a Zarr / OME-Zarr store."""
+    parser.add_argument("--level", type=int, default=None,
+                        help=f"Zarr / OME-Zarr pyramid level{when} (default 0, the finest)")
+    parser.add_argument("--memory", default=None, metavar="BYTES",
+                        help=f"the finest Zarr level whose float32 samples fit in BYTES, "
+                             f"e.g. 2GiB{when}")
+
+
+def zarr_options(args) -> dict:
+    """``--level`` / ``--memory`` as reader options (only those given)."""
+    out = {"level": args.level, "memory": _bytes(args.memory)}
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def _bytes(text):
@@ -104,7 +114,7 @@ def run_render_bricks(args, params: dict, out_exr: Path) -> int:
     import time
 
     from .composite import render_bricks
-    from .sweep import _write_whole
+    from .sweep import _write_whole, as_record
 
     if args.passes != 1:
         raise ParameterError("--passes does not combine with --bricks (one pass per frame)")
@@ -118,10 +128,7 @@ def run_render_bricks(args, params: dict, out_exr: Path) -> int:
                            level=args.level, memory=_bytes(args.memory),
                            variant=args.variant, **params)
     seconds = time.perf_counter() - t0
-    image = np.array(bitmap, dtype=np.float32)
-    names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
-    _write_whole({"image": image, "names": names, "format": bitmap.pixel_format().name},
-                 out_exr)
+    _write_whole(as_record(bitmap), out_exr)
     print(f"isomitsuba: rendered {args.scene} in {args.bricks} bricks in {seconds:.2f} s "
           f"(cluster start, brick reads and JIT compilation included)")
     print(f"isomitsuba: wrote {out_exr} (linear float EXR) and "
