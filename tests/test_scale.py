@@ -176,3 +176,61 @@ def test05_no_recompiles_on_iso_change_512(mi, dr):
     assert [h for h, _ in later if h not in first] == []
     assert np.isfinite(ts[0]).sum() > 5000
     assert not np.array_equal(ts[0], ts[1]) and not np.array_equal(ts[1], ts[2])
+
+
+# ------------------------------------------------------------------ one copy -----------
+
+RSS_SCRIPT = r"""
+import gc, json, sys
+import numpy as np
+import isomitsuba
+isomitsuba.set_variant("llvm_ad_rgb")
+from isomitsuba.shape import IsoSurface
+
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+
+# Warm up (Dr.Jit's first kernels, the thread pool), then reset the peak
+IsoSurface((np.random.default_rng(0).random((8, 8, 8)) * 200).astype(sys.argv[2]),
+           iso=100.5)
+gc.collect()
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")
+base = status("VmRSS")
+shape = IsoSurface({"filename": sys.argv[1], "iso": 500.5})
+print(json.dumps({"peak": status("VmHWM") - base, "now": status("VmRSS") - base}))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dtype", ["uint16", "float32"])
+def test06_peak_rss_of_a_256_load(tmp_path, dtype):
+    """A 256^3 .npy through the shape (file -> samples in their own type -> device
+    buffer, min-max bricks, distances): the peak RSS it adds is at most 1.25 x the
+    sample bytes + ACCELERATION_PEAK_BYTES_PER_SAMPLE per sample (measured: 2.14 x
+    and 1.57 x the sample bytes for uint16 and float32; at fae03d8, before issue 12,
+    the same load peaked at 437 MB for either, 13 x and 6.5 x: the map-then-copy
+    read, the float32 widening and the brick build's temporaries)."""
+    import json
+    import subprocess
+    import sys
+    from isomitsuba.volume.volume import ACCELERATION_PEAK_BYTES_PER_SAMPLE
+    n = 256
+    g = np.linspace(-1, 1, n, dtype=np.float32)
+    v = np.empty((n, n, n), dtype)
+    for k in range(n):
+        v[k] = ((g[None, :] ** 2 + g[:, None] ** 2 + g[k] ** 2) * 1000).astype(dtype)
+    path = tmp_path / f"v_{dtype}.npy"
+    np.save(path, v)
+    del v
+    out = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(path), dtype],
+                         capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr
+    rss = json.loads(out.stdout.strip().splitlines()[-1])
+    samples = n ** 3 * np.dtype(dtype).itemsize
+    bound = 1.25 * samples + ACCELERATION_PEAK_BYTES_PER_SAMPLE * n ** 3
+    print(f"{dtype}: peak {rss['peak'] / 2**20:.1f} MiB ({rss['peak'] / samples:.2f} x "
+          f"the samples), after {rss['now'] / 2**20:.1f} MiB; bound {bound / 2**20:.1f} MiB")
+    assert rss["now"] >= samples          # the samples are resident once, at least
+    assert rss["peak"] <= bound

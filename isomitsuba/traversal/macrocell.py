@@ -44,12 +44,22 @@ def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray
     """
     if brick < 1:
         raise ValueError(f"brick size must be >= 1, got {brick}")
-    lo = hi = np.asarray(values)
-    for axis in range(3):
-        lo = _reduce_bricks(lo, axis, brick, np.minimum)
-        hi = _reduce_bricks(hi, axis, brick, np.maximum)
-    return (np.ascontiguousarray(lo, dtype=np.float32),
-            np.ascontiguousarray(hi, dtype=np.float32))
+    values = np.asarray(values)
+    nz = values.shape[0]
+    mz = max(-(-(nz - 1) // brick), 1)
+    my, mx = (max(-(-(n - 1) // brick), 1) for n in values.shape[1:])
+    lo = np.empty((mz, my, mx), np.float32)
+    hi = np.empty((mz, my, mx), np.float32)
+    # One layer of bricks at a time: the temporaries are a few node planes, not a
+    # fraction of the volume
+    for k in range(mz):
+        slab = values[k * brick:min((k + 1) * brick, nz - 1) + 1]
+        for out, op in ((lo, np.minimum), (hi, np.maximum)):
+            plane = op.reduce(slab, axis=0)[None]
+            for axis in (1, 2):
+                plane = _reduce_bricks(plane, axis, brick, op)
+            out[k] = plane[0]
+    return lo, hi
 
 
 def _reduce_bricks(a: np.ndarray, axis: int, brick: int, op) -> np.ndarray:

@@ -27,8 +27,9 @@ _HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0,
 _MAX_HEADER = 10000
 
 
-def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
-    """Return (shape, dtype, data offset) from an open ``.npy`` file's header."""
+def _read_header(path, f, with_order: bool = False) -> tuple:
+    """Return (shape, dtype, data offset) from an open ``.npy`` file's header, and
+    whether it is in Fortran order if ``with_order``."""
     magic = f.read(len(MAGIC))
     if not magic:
         raise VolumeFormatError(f"{path}: empty file; expected a .npy header")
@@ -45,11 +46,12 @@ def _read_header(path, f) -> tuple[tuple[int, ...], np.dtype, int]:
         if version not in _HEADER_READERS:
             raise ValueError(f"unsupported .npy format version {version}, expected one "
                              f"of {sorted(_HEADER_READERS)}")
-        shape, _, dtype = _HEADER_READERS[version](head, max_header_size=_MAX_HEADER)
+        shape, fortran, dtype = _HEADER_READERS[version](head, max_header_size=_MAX_HEADER)
     except (ValueError, EOFError, SyntaxError, TypeError, KeyError, RecursionError,
             tokenize.TokenError) as e:  # numpy parses the header as a Python literal
         raise VolumeFormatError(f"{path}: malformed .npy header: {e}") from e
-    return shape, dtype, head.tell()
+    return (shape, dtype, head.tell(), bool(fortran)) if with_order else \
+        (shape, dtype, head.tell())
 
 
 def check_header(path, shape, dtype) -> tuple[int, ...]:
@@ -80,7 +82,7 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
     Bool, integer and floating dtypes are accepted and converted to float32.
     """
     with open(path, "rb") as f:
-        shape, dtype, offset = _read_header(path, f)
+        shape, dtype, offset, fortran = _read_header(path, f, with_order=True)
         size = os.fstat(f.fileno()).st_size
 
     # ---------------- Refuse from the header alone, before mapping anything
@@ -92,13 +94,16 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
             f"{path}: truncated .npy file: expected {expected} bytes for shape {shape} "
             f"{dtype}, found {size}")
 
-    # ---------------- Map, then copy: the Volume must not hold the file open
+    # ---------------- One copy: the samples read straight into their array (no mapped
+    # pages beside it, and the Volume does not hold the file open)
     try:
-        mapped = np.load(path, mmap_mode="r", allow_pickle=False)
-        data = np.array(mapped).reshape(spatial)
+        with open(path, "rb") as f:
+            f.seek(offset)
+            data = np.fromfile(f, dtype=dtype, count=count)
+        data = (np.ascontiguousarray(data.reshape(shape, order="F")) if fortran
+                else data.reshape(shape)).reshape(spatial)
     except (ValueError, EOFError, OSError, OverflowError) as e:
         raise VolumeFormatError(f"{path}: malformed .npy file: {e}") from e
-    del mapped
     return make_volume(path, data,
                        spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
                        origin=(0.0, 0.0, 0.0) if origin is None else origin, nan=nan)

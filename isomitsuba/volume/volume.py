@@ -42,6 +42,10 @@ from ..errors import ParameterError, VolumeDataError
 # Bytes per sample of what the shape builds beside the samples (macrocell and clip-box
 # min-max bricks of 2^3 cells: 2 float32 per 8 samples, and one distance byte per brick)
 ACCELERATION_BYTES_PER_SAMPLE = 1.125
+# Peak bytes per sample of the acceleration structures while the shape is built: the
+# bricks above plus the per-iso rebuild's temporaries (~10 bytes per brick); the bound
+# of tests/test_scale.py (peak RSS <= 1.25 x the sample bytes + this, measured 2.3)
+ACCELERATION_PEAK_BYTES_PER_SAMPLE = 2.5
 # Environment variable that overrides the memory a volume may take (bytes), e.g. to
 # refuse early on a shared machine; default: MemAvailable of /proc/meminfo
 MEMORY_ENV = "ISOMITSUBA_MEMORY"
