@@ -25,7 +25,8 @@ Subcommands:
 
 ``sweep scene.xml -o 'out/frame_{i}.exr' [-D key=start:stop:step ...] [--orbit N]
 [--cluster SPEC] [--force]``
-    Many frames on a Dask cluster: see :mod:`isomitsuba.distributed.commands`.
+    Many frames on a Dask cluster; ``render ... --bricks X,Y,Z [--cluster SPEC]`` renders
+    one frame data-parallel: see :mod:`isomitsuba.distributed.commands`.
 
 ``view VOLUME|SCENE.xml [--iso V] [--port P] [--no-browser] [--max-spp N]``
     Explore the iso-surfaces in a browser: a local server (127.0.0.1) renders on the
@@ -54,6 +55,7 @@ DEFAULT_VARIANT = "llvm_ad_rgb"
 EXIT_USAGE = 2
 HIST_BINS = 16        # bins of the printed histogram
 BAR_WIDTH = 40        # characters of the longest histogram bar
+SHOW_SUGGESTIONS = 15  # suggested iso-values printed at most (label maps have more)
 
 
 class CLIError(ValueError):
@@ -182,7 +184,7 @@ def _write(bitmap, out_exr: Path, out_png: Path):
 
 
 # Reader options: CLI flag name = read_volume / isosurface parameter name
-READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "nan", "cap")
+READER_FLAGS = ("channel", "dims", "dtype", "byteorder", "spacing", "origin", "nan", "cap")
 # Options of `render VOLUME` that an XML scene sets itself
 VOLUME_FLAGS = ("iso", "view", "size", "save_scene", "integrator", "method", "normals",
                 "traversal") + READER_FLAGS
@@ -253,6 +255,17 @@ def _render(args) -> int:
     params = {} if volume_mode else _parse_defines(args.define, args.spp)
     if volume_mode and args.spp is not None and args.spp < 1:
         raise CLIError(f"--spp must be at least 1, got {args.spp}")
+    if args.bricks is None and (args.level is not None or args.memory is not None):
+        raise CLIError("--level / --memory pick a Zarr level for --bricks renders (the "
+                       "isosurface shape reads level 0)")
+    if args.bricks is not None or args.cluster is not None:   # data-parallel, on Dask
+        from .distributed.commands import run_render_bricks
+        if args.bricks is None:
+            raise CLIError("--cluster renders with --bricks X,Y,Z (sweeps: isomitsuba sweep)")
+        if volume_mode:
+            raise CLIError("--bricks renders an XML scene: write one for this volume with "
+                           "--save-scene S.xml, then render S.xml --bricks X,Y,Z")
+        return run_render_bricks(args, params, out_exr)
 
     import mitsuba as mi
 
@@ -339,13 +352,21 @@ def _print_geometry(volume) -> None:
 def _info(args) -> int:
     from .data import resolve_data_file
     from .isovalues import OTSU_BINS, suggest
+    from .distributed.commands import zarr_options
     from .volume.params import load_volume
+    from .volume.volume import NonFiniteError
 
     path = Path(args.volume)
+    props = {"filename": str(path if path.exists() or ":" in str(path)
+                             else resolve_data_file(str(path))), **_reader_options(args),
+             **zarr_options(args)}
+    refused = 0                 # NaN / inf samples, without --nan: counted, shown as min
     try:
-        volume = load_volume({"filename": str(path if path.exists()
-                                               else resolve_data_file(str(path))),
-                              **_reader_options(args)})
+        try:
+            volume = load_volume(props)
+        except NonFiniteError as e:
+            refused = e.count
+            volume = load_volume({**props, "nan": "min"})
     except ValueError as e:
         raise CLIError(cli_spelling(str(e))) from e
     data = volume.data
@@ -359,7 +380,9 @@ def _info(args) -> int:
     print(f"  spacing     {sx:g}, {sy:g}, {sz:g} (X, Y, Z); extent "
           + " x ".join(f"{e:g}" for e in volume.extent))
     _print_geometry(volume)
-    replaced = (f"{volume.nonfinite} NaN/inf read as {volume.nan:g} (--nan)"
+    replaced = (f"{refused} NaN/inf, counted below as the minimum finite sample "
+                f"{volume.nan:g}: render with --nan VALUE (or --nan min)" if refused else
+                f"{volume.nonfinite} NaN/inf read as {volume.nan:g} (--nan)"
                 if volume.nonfinite else "no NaN/inf")
     print(f"  samples     {volume.source_dtype} as read (float32 here); {replaced}"
           + ("; capped: padded by one node of the minimum (--cap)" if args.cap else ""))
@@ -380,8 +403,12 @@ def _info(args) -> int:
     print(f"  suggested iso-values (the first is what `render VOLUME` uses without --iso; "
           f"thresholds of a {OTSU_BINS}-bin histogram, moved midway between the samples "
           f"around them):")
-    for s in suggest(data):
+    suggestions = suggest(data)
+    for s in suggestions[:SHOW_SUGGESTIONS]:
         print(f"    {s.value:<10.6g} {s.how}")
+    if len(suggestions) > SHOW_SUGGESTIONS:
+        print(f"    ... and {len(suggestions) - SHOW_SUGGESTIONS} more midpoints between "
+              f"levels, up to {suggestions[-1].value:g}")
     print(f"  These are statistics of the values, not of the anatomy: check by rendering, "
           f"e.g. {PROG} render {path} --iso VALUE -o out.exr")
     return 0
@@ -416,9 +443,12 @@ def _add_reader_options(parser) -> None:
     group.add_argument("--spacing", metavar="S|X,Y,Z",
                        help="node spacing, replacing the file's (the axes keep their "
                             "directions)")
-    group.add_argument("--nan", type=float, metavar="VALUE",
-                       help="read NaN / inf samples as VALUE (e.g. the background); "
-                            "default: refused")
+    group.add_argument("--origin", metavar="X,Y,Z",
+                       help="position of node (0, 0, 0), replacing the file's")
+    group.add_argument("--nan", metavar="VALUE|min",
+                       help="read NaN / inf samples as VALUE (e.g. the background; min: "
+                            "the smallest finite sample); default: refused (info counts "
+                            "them)")
     group.add_argument("--cap", action="store_true",
                        help="close surfaces at the grid boundary (pad one node of the "
                             "data minimum)")
@@ -480,6 +510,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=argparse.SUPPRESS)
     render.set_defaults(func=_render)
+    from .distributed.commands import add_render_options, add_sweep, add_zarr_options
+    add_render_options(render)
 
     info = sub.add_parser("info", help="describe a volume file and suggest iso-values",
                           description="Dimensions, geometry (origin, axes, orientation, "
@@ -489,11 +521,11 @@ def _parser() -> argparse.ArgumentParser:
                                      "DICOM folder, or a data-set name such as "
                                      "brainsmall.den")
     _add_reader_options(info)
+    add_zarr_options(info)
     info.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                       help=argparse.SUPPRESS)
     info.set_defaults(func=_info)
 
-    from .distributed.commands import add_sweep     # distributed rendering (Dask)
     add_sweep(sub, DEFAULT_VARIANT)
 
     view = sub.add_parser("view", help="explore iso-surfaces interactively in a browser",

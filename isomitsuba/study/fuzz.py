@@ -21,6 +21,7 @@ Needs ``hypothesis`` (the ``dev`` extra).
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import re
@@ -37,6 +38,7 @@ from hypothesis import strategies as st
 
 from ..errors import IsoError
 from ..volume import Volume, read_volume
+from ..volume.volume import STORED_DTYPES
 
 EXAMPLES = 100           # per target in the default suite
 DEADLINE_MS = 1000       # hypothesis deadline per example (tracemalloc slows things)
@@ -64,6 +66,7 @@ class Target:
     setup: object = None             # setup(workdir) -> folder to read (DICOM) or None
                                      # (read the file), after writing companion files
     seeds: tuple = ()                # alternative seeds (the "sniff" target)
+    shape: tuple = (5, 4, 3)         # the seed's volume (X, Y, Z)
 
 
 # ------------------------------------------------------------------ seed files
@@ -172,6 +175,30 @@ def _companion(files: dict):
     return setup
 
 
+def _optional(module: str):
+    """The module, or None where its library is not installed."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        return None
+
+
+def _mosaic_seed(nib) -> bytes | None:
+    """nibabel's Siemens DWI mosaic (48 tiles of 128 x 128, CSA header), if shipped."""
+    import gzip
+    import io
+    source = Path(nib.__file__).parent / "nicom" / "tests" / "data" / \
+        "siemens_dwi_1000.dcm.gz"
+    pydicom = _optional("pydicom")
+    if pydicom is None or not source.exists():
+        return None
+    ds = pydicom.dcmread(gzip.open(source))
+    ds.PixelData = (np.arange(896 * 896, dtype=np.uint16) % 4096).tobytes()
+    out = io.BytesIO()
+    ds.save_as(out)
+    return out.getvalue()
+
+
 def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
     """Targets of the readers of issue 14 (.npz, HDF5, TIFF, MetaImage, nibabel's MGH /
     Analyze), each only where its library is installed."""
@@ -182,19 +209,13 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
         t[name] = Target(name, _bytes_of(lambda p: save(p, v=data.astype("<i2")), ".npz",
                                          workdir), 160, "f.npz",
                          compressed=kind == "compressed")
-    try:
-        import h5py
-    except ImportError:
-        h5py = None
+    h5py = _optional("h5py")
     if h5py is not None:
         def write_h5(p):
             with h5py.File(p, "w") as f:
                 f.create_dataset("v", data=data.astype("<i2")).attrs["spacing"] = (1, 2, 3)
         t["hdf5"] = Target("hdf5", _bytes_of(write_h5, ".h5", workdir), 2048, "f.h5")
-    try:
-        import tifffile
-    except ImportError:
-        tifffile = None
+    tifffile = _optional("tifffile")
     if tifffile is not None:
         t["tiff"] = Target("tiff", _bytes_of(
             lambda p: tifffile.imwrite(p, data, photometric="minisblack"), ".tif",
@@ -204,10 +225,7 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
                                        resolution=(2.0, 4.0),
                                        metadata={"spacing": 2.5, "axes": "ZYX"}),
             ".tif", workdir), 512, "f.tif")
-    try:
-        import SimpleITK as sitk
-    except ImportError:
-        sitk = None
+    sitk = _optional("SimpleITK")
     if sitk is not None:
         img = sitk.GetImageFromArray(data.astype(np.int16))
         img.SetSpacing((0.5, 0.6, 2.0))
@@ -218,10 +236,7 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
         raw = (workdir / "seed.raw").read_bytes()
         t["metaimage-mhd"] = Target("metaimage-mhd", header, len(header), "seed.mhd",
                                     setup=_companion({"seed.raw": raw}))
-    try:
-        import nibabel as nib
-    except ImportError:
-        nib = None
+    nib = _optional("nibabel")
     if nib is not None:
         affine = np.array([[0, -0.8, 0, 10], [1.2, 0, 0, -5], [0, 0, 2, 3], [0, 0, 0, 1.0]])
         mgh = nib.MGHImage(data.transpose(2, 1, 0).astype(np.float32), affine)
@@ -234,6 +249,10 @@ def _library_targets(workdir: Path, data: np.ndarray) -> dict[str, Target]:
         t["analyze"] = Target("analyze", (workdir / "seed.hdr").read_bytes(), 348,
                               "seed.hdr", setup=_companion(
                                   {"seed.img": (workdir / "seed.img").read_bytes()}))
+        mosaic = _mosaic_seed(nib)
+        if mosaic is not None:
+            t["dicom-mosaic"] = Target("dicom-mosaic", mosaic, len(mosaic) - 896 * 896 * 2,
+                                       "mosaic.dcm", shape=(128, 128, 48))
     return t
 
 
@@ -327,7 +346,8 @@ def check_mutant(target: Target, workdir: Path, blob: bytes) -> None:
         assert result.data.nbytes <= limit, (
             f"{target.name}: {result.data.nbytes} bytes of samples from {inputs} bytes "
             f"of input (limit {limit})")
-        assert result.data.dtype == np.float32 and np.isfinite(result.data).all()
+        assert result.data.dtype.name in STORED_DTYPES and result.data.dtype.isnative
+        assert np.isfinite(result.data).all()
 
 
 def fuzz(target: Target, workdir: Path, examples: int, *, derandomize: bool = True,
@@ -349,4 +369,4 @@ def fuzz(target: Target, workdir: Path, examples: int, *, derandomize: bool = Tr
 TARGETS = ["den", "vol", "npy", "raw", "raw-explicit", "nrrd-raw", "nrrd-gzip",
            "nrrd-ascii", "nrrd-channels", "nifti", "nifti2", "nifti-gz", "dicom",
            "npz", "npz-compressed", "hdf5", "tiff", "tiff-imagej", "metaimage",
-           "metaimage-mhd", "mgh", "mgz", "analyze", "sniff"]
+           "metaimage-mhd", "mgh", "mgz", "analyze", "dicom-mosaic", "sniff"]

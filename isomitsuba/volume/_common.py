@@ -7,6 +7,7 @@ than that), and only then allocate. These helpers keep the messages alike.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import os
 from contextlib import contextmanager
@@ -15,7 +16,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from .volume import MAX_SAMPLES, Volume
+from .volume import Volume, check_fits
 
 # Decompressed data are produced in chunks of at most this many bytes.
 _CHUNK = 1 << 20
@@ -40,9 +41,11 @@ def require(module: str, *, package: str, extra: str, what: str, action="reading
         ) from e
 
 
-def check_samples(path, shape, what: str, axes: str = "X, Y, Z") -> int:
-    """Refuse a shape with a non-positive axis or more than MAX_SAMPLES samples; return
-    the number of samples. ``axes`` names the order of ``shape`` in messages.
+def check_samples(path, shape, what: str, axes: str = "X, Y, Z", itemsize: int = 4) -> int:
+    """Refuse a shape with a non-positive axis, or one whose samples (``itemsize``
+    bytes each as read) cannot fit in memory (:func:`~.volume.check_fits`: the bytes
+    needed and available are named); return the number of samples. ``axes`` names the
+    order of ``shape`` in messages.
 
     Python integers throughout: no overflow, whatever the header claims.
     """
@@ -54,10 +57,7 @@ def check_samples(path, shape, what: str, axes: str = "X, Y, Z") -> int:
     count = 1
     for n in shape:
         count *= n
-    if count > MAX_SAMPLES:
-        raise VolumeDataError(
-            f"{path}: {what} dimensions {shape} ({axes}) give {count} samples, more "
-            f"than the limit of {MAX_SAMPLES}; crop or downsample it first")
+    check_fits(count, itemsize, f"{path}: {what} dimensions {shape} ({axes})")
     return count
 
 
@@ -129,19 +129,26 @@ def decompress(path, fileobj, encoding: str, n_bytes: int, *, at_most=False) -> 
 
 @contextmanager
 def naming(path) -> Iterator[None]:
-    """Prefix a :class:`VolumeDataError` raised inside with the file's path."""
+    """Prefix a :class:`VolumeDataError` raised inside with the file's path (the same
+    type and attributes, e.g. :class:`NonFiniteError`'s ``count``)."""
     try:
         yield
     except VolumeDataError as e:
         if str(e).startswith(f"{path}:"):
             raise
-        raise VolumeDataError(f"{path}: {e}") from e
+        named = copy.copy(e)
+        named.args = (f"{path}: {e}",)
+        raise named from e
 
 
-def make_volume(path, data: np.ndarray, **geometry) -> Volume:
-    """``Volume(data, **geometry)``, with the path in any error."""
+def make_volume(path, data: np.ndarray, source_dtype=None, **geometry) -> Volume:
+    """``Volume(data, **geometry)``, with the path in any error; ``source_dtype`` names
+    the file's sample type where ``data`` was already converted (DICOM slices)."""
     with naming(path):
-        return Volume(data, **geometry)
+        volume = Volume(data, **geometry)
+    if source_dtype is not None:
+        object.__setattr__(volume, "source_dtype", str(np.dtype(source_dtype)))
+    return volume
 
 
 def channel_index(path, n: int, channel: int | None, what: str) -> int:
@@ -181,6 +188,22 @@ def drop_size1(path, shape, what: str, spatial: int = 3) -> tuple[int, ...]:
             f"{path}: expected a {spatial}-D {what}, found {len(shape)}-D with shape "
             f"{tuple(shape)} (size-1 axes beyond {spatial} are dropped)")
     return tuple(kept)
+
+
+# The most a compressed stream can expand: deflate's bound (1032:1); other codecs of
+# the library-read formats (TIFF's LZW, ...) are held to 4096:1
+DEFLATE_RATIO = 1032
+CODEC_RATIO = 4096
+
+
+def check_claim(path, *, claimed: int, stored: int, ratio: int = 1, what: str) -> None:
+    """Refuse a header that claims more sample bytes than ``stored`` bytes can hold
+    (``ratio`` > 1 for compressed data): checked before a library allocates them."""
+    if claimed > stored * ratio:
+        how = "" if ratio == 1 else f" {ratio} times (the most its compression expands)"
+        raise VolumeFormatError(
+            f"{path}: {what} claims {claimed} bytes of samples, more than the {stored} "
+            f"bytes of its data{how} can hold (truncated, or a header that lies)")
 
 
 def library_error(path, what: str, error: Exception) -> VolumeFormatError:

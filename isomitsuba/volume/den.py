@@ -26,7 +26,8 @@ import struct
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from .volume import MAX_SAMPLES, Volume
+from ._common import make_volume
+from .volume import Volume, check_fits
 
 HEADER_SIZE = 62
 MAGIC = 1
@@ -89,18 +90,12 @@ def read_den(path: str | os.PathLike, *, nan=None) -> Volume:
                 f"{path}: .den file has {size - expected_size} trailing bytes: expected "
                 f"{expected_size} bytes ({HEADER_SIZE} header + {map_length} data), "
                 f"found {size}")
-        if map_length > MAX_SAMPLES:
-            raise VolumeDataError(
-                f"{path}: volume of {map_length} samples exceeds the limit of "
-                f"{MAX_SAMPLES}; crop or downsample it first")
+        check_fits(map_length, 1, f"{path}: .den dimensions")
 
         # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
         data = np.fromfile(f, dtype=np.uint8, count=map_length)
     nx, ny, nz = map_len
-    try:
-        return Volume(data.reshape(nz, ny, nx), nan=nan)
-    except VolumeDataError as e:
-        raise VolumeDataError(f"{path}: {e}") from e
+    return make_volume(path, data.reshape(nz, ny, nx), nan=nan)
 
 
 def write_den(path: str | os.PathLike, data, byteorder: str = "<") -> None:
