@@ -88,7 +88,7 @@ MUTANTS = [
     m("marmitt-deriv-unscaled", CELL + "marmitt.py",
       "qa, qb, c = 3 * a * scale, 2 * b * scale, c * scale",
       "qa, qb, c = 3 * a, 2 * b, c",
-      "tests/test_stability.py -k test06",
+      "tests/test_regressions.py -k test11",
       "fix #3 undone: the derivative's coefficients are not scaled"),
     m("marmitt-middle-piece", CELL + "marmitt.py",
       "return hit_a | hit_b | hit_c, lo, hi", "return hit_a | hit_c, lo, hi",

@@ -6,8 +6,9 @@ The fixes of ``docs/robustness.md`` ("Bugs found and fixed") and where their tes
 1. marmitt refine, 12 steps: ``test_stability.py::test05`` (mutant ``marmitt-refine-8``);
 2. late hits from a fixed bracket widening: ``test_stability.py::test09``
    (``refine-fixed-slack``);
-3. the derivative's discriminant scaled: ``test_stability.py::test06``
-   (``marmitt-deriv-unscaled``);
+3. the derivative's discriminant scaled: test11 here, at the method itself
+   (``marmitt-deriv-unscaled``; ``test_stability.py::test06`` goes through
+   ``intersect_cells`` and the shape, which now rescale extreme values first);
 4. a zero direction is a miss: ``test_stability.py::test14`` (``zero-direction-hit``,
    equivalent: see ``docs/testing.md``);
 5. march counts its steps: ``test_stability.py::test15`` (``march-accumulates``);
@@ -306,3 +307,26 @@ def test10_triangle_test_against_float64(mi):
     hit = np.array(hit)
     assert inside[clear].sum() > 50 and (~inside[clear]).sum() > 1000
     assert np.array_equal(hit[clear], inside[clear])
+
+
+@pytest.mark.parametrize("scale", [1e-25, 1e20])
+def test11_marmitt_bracket_at_extreme_value_scales(mi, scale):
+    """Fix #3 at the method itself (``intersect_cells`` and the grid store now rescale
+    extreme values first, so only a direct call sees them): marmitt's bracket on the
+    saddle (x - 0.5)(y - 0.5) times ``scale``, iso -0.04 scale, ray (0, 1, 0.5) +
+    t (1, -1, 0) (crossings at 0.3 and 0.7, both ends on one side): the first crossing
+    is bracketed. Without scaling the derivative's coefficients its discriminant
+    (~scale^2) leaves float32's range and the pair is missed."""
+    from isomitsuba.cell import make_method
+    from isomitsuba.cell.cubic import cubic_coefficients, eval_cubic
+    from isomitsuba.study import cases as R
+    n = 1024                       # wide kernels: Dr.Jit's worker threads flush denormals
+    c = R.corners_of(lambda x, y, z: scale * (x - 0.5) * (y - 0.5), 1)[0] + 0.04 * scale
+    k = cubic_coefficients([mi.Float(np.full(n, v, np.float32)) for v in c],
+                           mi.Vector3f(0, 1, 0.5), mi.Vector3f(1, -1, 0))
+    s0, s1 = mi.Float(0), mi.Float(1)
+    hit, lo, hi = make_method("marmitt").bracket(k, s0, s1, eval_cubic(k, s0),
+                                                 eval_cubic(k, s1))
+    assert np.array(hit).all()
+    assert (np.array(lo) <= 0.3).all() and (np.array(hi) >= 0.3).all()
+    assert (np.array(hi) < 0.7).all()
