@@ -28,6 +28,7 @@ _VARIANT_MODULES = (
     "isomitsuba.samplers.subpixel",
     "isomitsuba.hitreuse",
     "isomitsuba.integrators.multisample",
+    "isomitsuba.integrators.check",
 )
 
 

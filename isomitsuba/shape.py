@@ -84,6 +84,10 @@ can expose them all; unknown names are errors.
 
 Normals face the lower-value side of the iso-surface (``n = -grad f / |grad f|``).
 
+``mi.traverse(scene)`` lists ``ID.iso``, ``ID.data``, ``ID.to_world`` and the BSDF's
+parameters (``ID``: the shape's id); ``params.update()`` applies them
+(:mod:`isomitsuba.parameters`).
+
 In XML::
 
     <shape type="isosurface">
@@ -116,6 +120,7 @@ from .cell import METHODS, NORMALS, make_method
 from .cell.cubic import cubic_coefficients, eval_cubic
 from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradients,
                            virtual_voxel_gradient)
+from . import parameters
 from .errors import ParameterError, check_choice
 from .traversal import dda, march
 from .traversal.dda import CORNERS, BrickLevel, GridBuffers, Hit, first_cell, gather
@@ -222,29 +227,7 @@ class IsoSurface:
         iso = self.volume.check_iso(0.5 * (lo + hi) if _get(props, "iso") is None
                                     else _get(props, "iso"))
 
-        # ---- Placement: grid space -> object space (spacing) -> world (to_world)
-        to_world = _get(props, "to_world")
-        to_world = (mi.ScalarTransform4d() if to_world is None else
-                    mi.ScalarTransform4d(np.array(to_world.matrix, dtype=np.float64)))
-        self._grid_to_world_s = to_world @ mi.ScalarTransform4d(
-            self.volume.grid_to_object())
-        # Opaque, so that moving the shape does not bake constants into the kernel. The
-        # ray setup runs in float64: a camera ~200 cells away would otherwise lose
-        # ~1e-5 cells to rounding before the traversal even starts.
-        self._to_grid = mi.Transform4d(self._grid_to_world_s.inverse())
-        self._grid_to_world = mi.Transform4f(
-            np.array(self._grid_to_world_s.matrix, dtype=np.float32))
-        self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
-        self._to_grid32 = mi.Transform4f(np.array(self._grid_to_world_s.inverse().matrix,
-                                                  dtype=np.float32))
-        dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64,
-                       self._to_grid32)
-
-        # The largest world length of a unit grid step (spectral norm), for hit_error
-        self._stretch = float(np.linalg.norm(
-            np.array(self._grid_to_world_s.matrix, dtype=np.float64)[:3, :3], 2))
-        # World distance a spawned ray needs beyond 2 hit_error (see cell/__init__.py)
-        self.spawn_floor = self._method.spawn_floor * self._stretch
+        self.set_to_world(_get(props, "to_world"))
         self._grid = self._build_grid()
         # Iterations a traversal loop may take (opaque: no kernel per grid size); a lane
         # that reaches it ends with no hit and is counted (traversal_exhausted)
@@ -281,6 +264,47 @@ class IsoSurface:
             grid.gradients = _buffer(vertex_gradients(v))
         dr.eval(grid.values, grid.gradients, [(l.mins, l.maxs) for l in levels])
         return grid
+
+    def set_to_world(self, to_world=None):
+        """Place the grid: grid space -> object space (spacing) -> world (``to_world``,
+        a transform or 4x4 matrix; None: identity). Every placement is an opaque kernel
+        input, so moving the shape compiles nothing."""
+        to_world = (mi.ScalarTransform4d() if to_world is None else
+                    mi.ScalarTransform4d(np.array(to_world.matrix, dtype=np.float64)))
+        self.to_world = to_world
+        self._grid_to_world_s = to_world @ mi.ScalarTransform4d(
+            self.volume.grid_to_object())
+        # Opaque, so that moving the shape does not bake constants into the kernel. The
+        # ray setup runs in float64: a camera ~200 cells away would otherwise lose
+        # ~1e-5 cells to rounding before the traversal even starts.
+        self._to_grid = mi.Transform4d(self._grid_to_world_s.inverse())
+        self._grid_to_world = mi.Transform4f(
+            np.array(self._grid_to_world_s.matrix, dtype=np.float32))
+        self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
+        self._to_grid32 = mi.Transform4f(np.array(self._grid_to_world_s.inverse().matrix,
+                                                  dtype=np.float32))
+        dr.make_opaque(self._to_grid, self._grid_to_world, self._grid_to_world64,
+                       self._to_grid32)
+
+        # The largest world length of a unit grid step (spectral norm), for hit_error
+        self._stretch = float(np.linalg.norm(
+            np.array(self._grid_to_world_s.matrix, dtype=np.float64)[:3, :3], 2))
+        # World distance a spawned ray needs beyond 2 hit_error (see cell/__init__.py)
+        self.spawn_floor = self._method.spawn_floor * self._stretch
+
+    def set_data(self, data):
+        """Replace the samples (an array or tensor in tensor order (Z, Y, X)), keeping
+        the spacing, origin, placement and iso-value (which must still lie inside the
+        new data range). The grid store and the empty-space structure are rebuilt; for
+        samples of the same shape no kernel is recompiled."""
+        data = np.asarray(data, dtype=np.float32)
+        old = self.volume
+        if data.shape != old.data.shape:
+            raise ParameterError(f"isosurface: new data must have the shape "
+                                 f"{old.data.shape} (Z, Y, X) of the old, got {data.shape}")
+        self.volume = old._derived(data, to_object=old.grid_to_object())
+        self._grid = self._build_grid()
+        self.set_iso(self._iso_value)
 
     @property
     def iso(self) -> float:
@@ -587,14 +611,19 @@ class IsoSurfaceStandIn(mi.Mesh):
         super().__init__(name, 3, 1, mesh_props)
         if props.id():
             self.set_id(props.id())         # so mi.traverse names it like the XML id
-        bb = self.isosurface.bbox()
-        params = mi.traverse(self)
-        # Buffer types differ between JIT and scalar variants: reuse the mesh's own
-        params["vertex_positions"] = type(params["vertex_positions"])(np.array(
-            [bb.min, 0.5 * (bb.min + bb.max), bb.max], dtype=np.float32).ravel())
-        params["faces"] = type(params["faces"])(np.array([0, 1, 2], dtype=np.uint32))
-        params.update()
+        parameters.place_mesh(self)
+        # A mesh attribute keeps Mitsuba's loader (optimize=True) from merging stand-ins
+        # that share a BSDF into one plain mesh, which would lose their iso-surfaces
+        self.add_attribute("vertex_isosurface", 1, [0.0, 0.0, 0.0])
         self.isosurface.bind(self)
+
+    def traverse(self, callback):
+        """``mi.traverse``: the BSDF and the iso-surface's ``iso``, ``data``,
+        ``to_world`` (:mod:`isomitsuba.parameters`)."""
+        parameters.traverse(self, callback)
+
+    def parameters_changed(self, keys=[]):
+        parameters.parameters_changed(self, keys)
 
     def __repr__(self):
         return f"IsoSurfaceStandIn[{self.isosurface}]"
