@@ -380,9 +380,17 @@ def check_llvm() -> LLVMInfo:
 
 def set_variant(*variants: str) -> None:
     """``mitsuba.set_variant(*variants)``, after :func:`check_llvm` if any of them is an
-    ``llvm_*`` variant, so that a too-old libLLVM raises here instead of aborting later."""
+    ``llvm_*`` variant, so that a too-old libLLVM raises here instead of aborting later;
+    ``cuda_*`` variants (all of them) without a CUDA device raise a one-line
+    ``RuntimeError`` instead of Dr.Jit's ``jit_init_thread_state()`` message."""
     if any(str(v).startswith("llvm_") for v in variants):
         check_llvm()
+    if variants and all(str(v).startswith("cuda_") for v in variants):
+        import drjit as dr
+        if not dr.has_backend(dr.JitBackend.CUDA):
+            raise RuntimeError(f"variant {variants[0]} needs an NVIDIA GPU with its CUDA "
+                               f"driver, and Dr.Jit found none; use an llvm_* variant "
+                               f"(e.g. llvm_ad_rgb) on this machine")
     import mitsuba as mi
     mi.set_variant(*variants)
 

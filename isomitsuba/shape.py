@@ -69,6 +69,13 @@ directly (no triangle mesh in between).
    * - step
      - float
      - ``march`` only: sampling step in cells. (Default: 0.5)
+   * - inside
+     - string
+     - Which side of the iso-value is the object's inside: ``above`` (values above
+       ``iso``: dense tissue in CT/MRI) or ``below`` (values below: distance fields,
+       ``|p|``). Normals point out of it, so one-sided BSDFs (``diffuse``,
+       ``conductor``) show their front from outside and a ``dielectric`` holds its
+       glass inside. (Default: ``above``)
    * - to_world
      - transform
      - Object-to-world transform. Object space is the volume's own frame: node
@@ -82,7 +89,8 @@ Parameters that belong to another method or traversal than the chosen one (e.g.
 ``eps`` with ``method="marmitt"``) are accepted and ignored, so that one scene template
 can expose them all; unknown names are errors.
 
-Normals face the lower-value side of the iso-surface (``n = -grad f / |grad f|``).
+Normals point out of the inside (``n = -grad f / |grad f|`` for ``inside="above"``, the
+default: towards lower values; ``+grad f / |grad f|`` for ``"below"``).
 
 ``mi.traverse(scene)`` lists ``ID.iso``, ``ID.data``, ``ID.to_world`` and the BSDF's
 parameters (``ID``: the shape's id); ``params.update()`` applies them
@@ -130,10 +138,12 @@ from .volume import Volume
 from .volume.params import READER_PARAMETERS, get as _get, load_volume
 
 TRAVERSALS = ("macrocell", "dda", "octree", "nested", "march")
+# Which side of the iso-value is the inside of the object (normals point away from it)
+INSIDE = ("above", "below")
 # Parameters of the intersection methods, accepted where the chosen method has them
 METHOD_PARAMETERS = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
 PARAMETERS = ("filename", "data", "iso", "spacing", "method", "normals", "traversal",
-              "brick", "depth", "factors", "step", "to_world") + METHOD_PARAMETERS + \
+              "brick", "depth", "factors", "step", "to_world", "inside") + METHOD_PARAMETERS + \
     READER_PARAMETERS
 
 
@@ -176,10 +186,12 @@ def _pyramid_sizes(traversal, depth, factors) -> tuple:
 def _check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
     keys = props.keys()
+    bsdfs = [key for key in keys if isinstance(props[key], mi.BSDF)]
+    if len(bsdfs) > 1:                       # Mitsuba's shapes refuse a second one too
+        raise ParameterError(f"isosurface: only a single BSDF child object can be "
+                             f"specified per shape, got {len(bsdfs)} ({', '.join(bsdfs)})")
     for key in keys:
-        if key in PARAMETERS:
-            continue
-        if isinstance(props[key], mi.BSDF):
+        if key in PARAMETERS or key in bsdfs:
             continue
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
@@ -215,6 +227,7 @@ class IsoSurface:
         self.normals = check_choice("normals", str(_get(props, "normals", "exact")), NORMALS)
         self.traversal = check_choice("traversal", str(_get(props, "traversal", "macrocell")),
                                       TRAVERSALS)
+        self.inside = check_choice("inside", str(_get(props, "inside", "above")), INSIDE)
         brick = _parse_brick(_get(props, "brick", DEFAULT_BRICK))
         self.brick = brick if self.traversal == "macrocell" else 0
         self.pyramid = _pyramid_sizes(self.traversal, _get(props, "depth", 4),
@@ -496,7 +509,8 @@ class IsoSurface:
 
     def compute_surface_interaction(self, ray, pi, ray_flags=0, recursion_depth=0,
                                     active=True):
-        """Surface interaction at the preliminary hit ``pi``; normals face lower values."""
+        """Surface interaction at the preliminary hit ``pi``; normals point out of the
+        inside (to lower values for ``inside="above"``, to higher for ``"below"``)."""
         active = mi.Bool(active) & pi.is_valid()
         o, d = self._grid_ray(ray)
         # t to float64 accuracy (see _trace), so the point lies on the surface
@@ -509,6 +523,9 @@ class IsoSurface:
         u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
 
         grad = self._gradient(cell, u, mi.Vector3f(p_grid), active)
+        # Out of the inside: down the gradient where values above iso are inside
+        if self.inside == "below":
+            grad = -grad
         n = dr.normalize(self._grid_to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
         # A vanishing gradient (flat cell) has no direction: face the ray instead
         n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))

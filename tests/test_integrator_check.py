@@ -111,3 +111,29 @@ def test06_shared_bsdf_not_merged(mi, tmp_path):
     scene = mi.load_string(f'<scene version="3.0.0"><bsdf type="diffuse" id="m"/>'
                            f'{shapes}</scene>')
     assert sorted(s.id() for s in scene.shapes() if hasattr(s, "isosurface")) == ["a", "b"]
+
+
+def test07_shapegroup_refused_for_every_integrator(mi):
+    group = {"type": "scene",
+             "g": {"type": "shapegroup", "head": {"type": "isosurface",
+                                                  "data": mi.TensorXf(ball(12)),
+                                                  "iso": 0.2}},
+             "i": {"type": "instance", "shapegroup": {"type": "ref", "id": "g"}},
+             "sensor": {"type": "perspective",
+                        "film": {"type": "hdrfilm", "width": 4, "height": 4}}}
+    for integrator in ("isodirect", "isopath", "path"):
+        scene = mi.load_dict({**group, "integrator": {"type": integrator}})
+        with pytest.raises(ParameterError, match="isosurface head is inside a shapegroup "
+                                                 "/ instance"):
+            mi.render(scene)
+    # An iso-surface beside instanced native shapes is fine
+    mixed = mi.load_dict({"type": "scene", "integrator": {"type": "isodirect"},
+                          "g": {"type": "shapegroup", "s": {"type": "sphere",
+                                                            "radius": 0.2}},
+                          "i": {"type": "instance", "shapegroup": {"type": "ref", "id": "g"},
+                                "to_world": mi.ScalarTransform4f().translate([0, -2, 0])},
+                          "ball": {"type": "isosurface", "data": mi.TensorXf(ball(12)),
+                                   "iso": 0.2},
+                          "sensor": {"type": "perspective",
+                                     "film": {"type": "hdrfilm", "width": 4, "height": 4}}})
+    assert np.array(mi.render(mixed)).shape == (4, 4, 3)

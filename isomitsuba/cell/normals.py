@@ -1,8 +1,8 @@
 """Surface normal estimators at a hit inside a cell.
 
 All estimators return the *unnormalised* gradient direction in grid space; the shape
-negates, transforms and normalises it, so that normals face the **lower-value side**
-(for CT/MRI data with dense tissue inside: outward, towards the air).
+orients (out of the shape's ``inside``: towards lower values by default), transforms
+and normalises it (for CT/MRI data with dense tissue inside: outward, towards the air).
 
 - ``exact``: analytic gradient of the cell's trilinear interpolant at the hit.
 - ``grid``:  central-difference gradients stored at the vertices (one-sided at the

@@ -14,8 +14,10 @@ integrators), which :func:`install` wraps once per variant: ``mi.render``,
 ``integrator.render`` and the command line all go through them. Scenes without
 iso-surfaces, and the project's integrators (those defined in
 ``isomitsuba.integrators``; an ``isoaov`` with a nested integrator only if the nested
-one is iso-aware too), are not affected. The cost is a Python loop over
-``scene.shapes()`` per render call.
+one is iso-aware too), are not affected. Iso-surfaces inside a ``shapegroup`` (placed
+by ``instance`` shapes) are refused for every integrator: the bridge cannot reach them.
+The cost is a Python loop over ``scene.shapes()`` per render call (and an
+``mi.traverse`` of scenes with instances).
 """
 
 from __future__ import annotations
@@ -97,9 +99,27 @@ def has_isosurfaces(scene) -> bool:
     return any(hasattr(s, "isosurface") for s in scene.shapes())
 
 
+def instanced_isosurfaces(scene) -> list:
+    """Ids of the iso-surfaces inside the ``shapegroup`` shapes of ``scene``, where it
+    has ``instance`` shapes (found through ``mi.traverse(scene)``)."""
+    if not any(shape.class_name() == "Instance" for shape in scene.shapes()):
+        return []
+    # Shape groups are children of the scene, not of their instances
+    direct = {id(shape) for shape in scene.shapes()}
+    return [node.id() or "isosurface" for node in mi.traverse(scene).hierarchy
+            if hasattr(node, "isosurface") and id(node) not in direct]
+
+
 def check(integrator, scene):
     """Raise :class:`ParameterError` if ``scene`` holds iso-surfaces that
-    ``integrator`` cannot see."""
+    ``integrator`` cannot see, or iso-surfaces in a ``shapegroup`` (which no integrator
+    sees in Mitsuba 3.9.1)."""
+    instanced = instanced_isosurfaces(scene) if isinstance(scene, mi.Scene) else []
+    if instanced:
+        raise ParameterError(
+            f"isosurface {', '.join(instanced)} is inside a shapegroup / instance, which "
+            f"Mitsuba 3.9.1 traces natively only: place each copy as its own isosurface "
+            f"with a to_world instead (see docs/bridge.md)")
     if isinstance(scene, mi.Scene) and integrator is not None and not iso_aware(integrator) and \
             has_isosurfaces(scene):
         raise ParameterError(blind_integrator_message(integrator))

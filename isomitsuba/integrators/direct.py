@@ -75,9 +75,12 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
 
         # ---------------------- Directly visible emitters ------------------------
         result = mi.Spectrum(0)
-        if not self.hide_emitters:
-            result += si.emitter(scene, active).eval(si, active)
+        emitter = si.emitter(scene, active)
+        if not self.hide_emitters and emitter is not None:   # None: scalar, no emitter
+            result += emitter.eval(si, active)
 
+        if not dr.is_jit_v(mi.Float) and not valid:   # scalar miss: si.bsdf() would crash
+            return result
         bsdf = si.bsdf(ray)
         if self.shading == "phong":
             result += self._phong(scene, sampler, si, bsdf, ray, isos, valid)
@@ -90,7 +93,8 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         if not self.shadows:
             return active
         shadow = bridge.spawn_ray_to(si, ds.p, isos, offset)
-        return active & ~bridge.ray_test(scene, shadow, isos, active)
+        # mi.Bool: in scalar variants `~` of a Python bool is an int (-1 / -2)
+        return mi.Bool(active & ~bridge.ray_test(scene, shadow, isos, active))
 
     def _phong(self, scene, sampler, si, bsdf, ray, isos, active):
         # ---------------------- Phong local illumination -------------------------

@@ -22,7 +22,8 @@ sampling combined by multiple importance sampling (power heuristic), Russian rou
 after ``rr_depth`` bounces, any Mitsuba BSDF, area lights, environment maps, point and
 directional lights. Every intersection and shadow query goes through
 :mod:`.bridge`, so iso-surfaces and native shapes occlude and light each other. Like
-``path``, it is not differentiable.
+``path``, it is not differentiable. It needs an ``llvm_*`` or ``cuda_*`` variant
+(``scalar_*`` variants are refused).
 
 In XML: ``<integrator type="isopath"><integer name="max_depth" value="8"/></integrator>``.
 """
@@ -32,6 +33,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ..errors import ParameterError
 from . import bridge
 
 
@@ -47,6 +49,10 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props):
         super().__init__(props)
+        if not dr.is_jit_v(mi.Float):
+            raise ParameterError(f"isopath needs an llvm_* or cuda_* variant, not "
+                                 f"{mi.variant()} (isodirect and isoaov run in scalar "
+                                 f"variants)")
         self.max_depth = props.get("max_depth", -1)
         self.rr_depth = props.get("rr_depth", 5)
         self.hide_emitters = props.get("hide_emitters", False)
