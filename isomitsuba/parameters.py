@@ -51,16 +51,17 @@ class _MeshParameters(mi.TraversalCallback):
 
 
 def _values(standin):
-    """The traversable objects of ``standin``'s iso-surface, made on first use."""
+    """The traversable objects of ``standin``'s iso-surface, made on first use and kept
+    as ``IsoSurface.parameters`` (where :mod:`isomitsuba.attach` finds those with
+    gradients enabled)."""
     iso = standin.isosurface
-    if getattr(standin, "_iso_parameters", None) is None:
-        jit = dr.is_jit_v(mi.Float)
-        standin._iso_parameters = {
-            "iso": iso._iso if jit else iso.iso,
+    if getattr(iso, "parameters", None) is None:
+        iso.parameters = {
+            "iso": dr.opaque(mi.Float, iso.iso) if dr.is_jit_v(mi.Float) else iso.iso,
             "data": mi.TensorXf(iso.volume.data),
             "to_world": mi.Transform4f(np.array(iso.to_world.matrix, dtype=np.float32)),
         }
-    return standin._iso_parameters
+    return iso.parameters
 
 
 def traverse(standin, callback):
@@ -84,12 +85,9 @@ def parameters_changed(standin, keys):
         iso.set_to_world(mi.ScalarTransform4d(matrix.reshape(4, 4)))
         place_mesh(standin)
     if "iso" in keys or "data" in keys:
-        value = values["iso"]
-        iso.set_iso(float(dr.detach(value)[0]))
-        # The shape reads the parameter object itself (opaque: no recompile; gradients
-        # enabled on it reach the shape)
-        dr.make_opaque(value)
-        iso._iso = value
+        # The traversal reads its own (opaque, detached) copy; the parameter object, and
+        # gradients enabled on it, reach the hit through isomitsuba.attach
+        iso.set_iso(float(dr.detach(values["iso"])[0]))
 
 
 def place_mesh(standin):

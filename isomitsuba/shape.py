@@ -94,7 +94,11 @@ default: towards lower values; ``+grad f / |grad f|`` for ``"below"``).
 
 ``mi.traverse(scene)`` lists ``ID.iso``, ``ID.data``, ``ID.to_world`` and the BSDF's
 parameters (``ID``: the shape's id); ``params.update()`` applies them
-(:mod:`isomitsuba.parameters`).
+(:mod:`isomitsuba.parameters`). In ``llvm_ad_*`` variants they are differentiable:
+``mi.render(scene, params)`` then ``dr.forward`` / ``dr.backward`` through ``isodirect``,
+``isopath`` and ``isoaov``; the intersection is detached and the hit point and normal
+re-attached by the implicit function theorem (:mod:`isomitsuba.attach`). **Silhouettes
+and other visibility changes are not differentiated** (``docs/differentiable.md``).
 
 In XML::
 
@@ -128,7 +132,7 @@ from .cell import METHODS, NORMALS, make_method
 from .cell.cubic import cubic_coefficients, eval_cubic
 from .cell.normals import (exact_gradient, interpolated_gradient, vertex_gradients,
                            virtual_voxel_gradient)
-from . import parameters
+from . import attach, parameters
 from .errors import ParameterError, check_choice
 from .traversal import dda, march
 from .traversal.dda import CORNERS, BrickLevel, GridBuffers, Hit, first_cell, gather
@@ -249,6 +253,8 @@ class IsoSurface:
                             else dda.step_budget(self.volume.shape_xyz))
         self._budget = dr.opaque(mi.UInt32, self.step_budget)
         self.set_iso(iso)
+        # mi.traverse parameters (isomitsuba.parameters), made when first traversed
+        self.parameters = None
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
         self._shape_ptr = self._no_shape
@@ -364,8 +370,11 @@ class IsoSurface:
         return 1
 
     def _grid_ray(self, ray):
-        """The ray in grid space, in float64; same parameter t as in world space."""
-        return self._to_grid @ mi.Point3d(ray.o), self._to_grid @ mi.Vector3d(ray.d)
+        """The ray in grid space, in float64; same parameter t as in world space.
+        Detached: the intersection is not differentiated (see isomitsuba.attach)."""
+        o, d = (dr.detach(ray.o), dr.detach(ray.d)) if dr.is_diff_v(mi.Float) else \
+            (ray.o, ray.d)
+        return self._to_grid @ mi.Point3d(o), self._to_grid @ mi.Vector3d(d)
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
         """First hit along ``ray`` within ``[0, ray.maxt]`` (``t = inf`` where none)."""
@@ -395,7 +404,12 @@ class IsoSurface:
     def _trace(self, ray, active, box=None):
         """(preliminary intersection, traversal steps, budget exhausted) of ``ray``;
         ``box`` (grid-space corners, per lane) limits the search further to a part of
-        the grid."""
+        the grid. Not differentiated (AD suspended; hits are attached afterwards by
+        isomitsuba.attach)."""
+        with dr.suspend_grad():
+            return self._trace_detached(ray, active, box)
+
+    def _trace_detached(self, ray, active, box=None):
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -543,6 +557,8 @@ class IsoSurface:
         si.prim_index = pi.prim_index
         si.time = ray.time
         si.wavelengths = ray.wavelengths
+        if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
+            si = attach.attach(self, ray, si, active)
         return si
 
     def hit_error(self, si, active=True):

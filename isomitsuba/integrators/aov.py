@@ -22,6 +22,12 @@
 Like Mitsuba's ``aov`` integrator, the film gets one channel per scalar (``dd.T``,
 ``nn.X``, ``nn.Y``, ``nn.Z``, ...) after R, G, B, A, so an ``hdrfilm`` writes them into
 one multichannel EXR.
+
+Differentiable in ``llvm_ad_*`` variants with respect to iso-surface parameters
+(``mi.traverse``: ``ID.iso``, ``ID.data``, ``ID.to_world``) and the usual Mitsuba ones,
+through Mitsuba's default naive-AD ``render_forward`` / ``render_backward``; iso-surface
+hits are attached by :mod:`isomitsuba.attach`, silhouettes and shadow edges excluded
+(``docs/differentiable.md``).
 """
 
 from __future__ import annotations

@@ -34,6 +34,12 @@ irradiance for a directional one.
 
 In XML: ``<integrator type="isodirect"><string name="shading" value="bsdf"/></integrator>``;
 in Python: ``{"type": "isodirect", "shading": "phong", "exponent": 16}``.
+
+Differentiable in ``llvm_ad_*`` variants with respect to iso-surface parameters
+(``mi.traverse``: ``ID.iso``, ``ID.data``, ``ID.to_world``) and the usual Mitsuba ones,
+through Mitsuba's default naive-AD ``render_forward`` / ``render_backward``; iso-surface
+hits are attached by :mod:`isomitsuba.attach`, silhouettes and shadow edges excluded
+(``docs/differentiable.md``).
 """
 
 from __future__ import annotations

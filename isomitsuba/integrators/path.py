@@ -22,7 +22,9 @@ sampling combined by multiple importance sampling (power heuristic), Russian rou
 after ``rr_depth`` bounces, any Mitsuba BSDF, area lights, environment maps, point and
 directional lights. Every intersection and shadow query goes through
 :mod:`.bridge`, so iso-surfaces and native shapes occlude and light each other. Like
-``path``, it is not differentiable. It needs an ``llvm_*`` or ``cuda_*`` variant
+``path``, it differentiates through naive AD (Mitsuba's default ``render_forward`` /
+``render_backward``): gradients with respect to iso-surface parameters reach the hits
+through :mod:`isomitsuba.attach`, silhouettes and shadow edges excluded. It needs an ``llvm_*`` or ``cuda_*`` variant
 (``scalar_*`` variants are refused).
 
 In XML: ``<integrator type="isopath"><integer name="max_depth" value="8"/></integrator>``.

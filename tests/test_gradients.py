@@ -1,0 +1,100 @@
+"""Differentiable iso-surfaces (isomitsuba/attach.py): gradients of renders through
+mi.render(scene, params) + dr.forward / dr.backward against central finite differences
+of the same renders (isomitsuba/study/gradcheck.py), away from silhouettes.
+
+Tolerance: a pixel channel agrees when |ad - fd| <= 2 % of |fd| + 2 % of max|ad|; at
+least 98 % of the channels of pixels away from silhouettes must agree (measured: 98.97 %
+worst, for exact normals, whose shading jumps where the hit crosses a cell face: the
+trilinear interpolant is only C0; 100 % for grid and smooth normals)."""
+
+import numpy as np
+import pytest
+
+from isomitsuba.study import gradcheck as G
+
+pytestmark = pytest.mark.usefixtures("variant")
+
+N = 24
+_g = np.linspace(-1, 1, N)
+_Z, _Y, _X = np.meshgrid(_g, _g, _g, indexing="ij")
+ONE_SAMPLE = np.zeros((N, N, N))
+ONE_SAMPLE[12, 3, 12] = 1                   # a node just inside the front of the ball
+SMOOTH = 0.05 * np.cos(2 * _X) * np.cos(3 * _Z)
+
+PERTURBATIONS = {
+    "iso": G.iso_shift(h=1e-4),
+    "sample": G.data_tangent(ONE_SAMPLE, "one sample", h=1e-3),
+    "smooth": G.data_tangent(SMOOTH, "smooth field", h=1e-2),
+    "translation": G.translation(h=1e-4),
+}
+CASES = [("isodirect", "exact"), ("isodirect", "grid"), ("isodirect", "smooth"),
+         ("isoaov", "exact"), ("isoaov", "grid"), ("isopath", "exact")]
+
+_scenes = {}
+
+
+def scene(mi, integrator, normals):
+    key = (integrator, normals)
+    if key not in _scenes:
+        s = G.ball_scene(mi, integrator, normals=normals, n=N, second=False)
+        _scenes[key] = (s, mi.traverse(s))
+    return _scenes[key]
+
+
+@pytest.mark.parametrize("integrator, normals", CASES, ids=lambda v: v)
+@pytest.mark.parametrize("what", list(PERTURBATIONS))
+def test01_forward_matches_central_differences(mi, dr, integrator, normals, what):
+    s, params = scene(mi, integrator, normals)
+    perturbation = PERTURBATIONS[what]
+    fd, minus, zero, plus = G.central_difference(mi, dr, s, params, perturbation)
+    ad = G.forward_gradient(mi, dr, s, params, perturbation)
+    mask = G.interior_mask(minus, zero, plus)
+    assert mask.sum() > 200
+    fraction, _ = G.agreement(fd, ad, mask)
+    assert fraction >= 0.98, f"{fraction:.4f} of pixel channels agree"
+    # Not trivially: where the image changes, the gradient is there
+    channels = slice(0, 3) if integrator != "isoaov" else slice(4, None)
+    changes = np.abs(fd[mask][..., channels]).max(-1) > 1e-3
+    assert changes.sum() >= (5 if what == "sample" else 100)
+    assert (np.abs(ad[mask][..., channels]).max(-1)[changes] > 0).mean() > 0.95
+
+
+def test02_reverse_equals_forward(mi, dr):
+    s, params = scene(mi, "isodirect", "grid")
+    weights = np.random.default_rng(1).random((40, 40, 4))
+    for perturbation in PERTURBATIONS.values():
+        ad = G.forward_gradient(mi, dr, s, params, perturbation)
+        back = G.reverse_gradient(mi, dr, s, params, perturbation, weights)
+        assert back == pytest.approx(float((ad * weights).sum()), rel=1e-3)
+
+
+def test03_reverse_into_the_parameters(mi, dr):
+    """dr.backward reaches the traversed parameters themselves: the iso-value and the
+    sample tensor, whose gradient is the forward gradient along each tangent."""
+    s, params = scene(mi, "isodirect", "exact")
+    weights = np.random.default_rng(2).random((40, 40, 4))
+    expected = {k: float((G.forward_gradient(mi, dr, s, params, PERTURBATIONS[k]) *
+                          weights).sum()) for k in ("iso", "smooth")}
+    dr.enable_grad(params["a.iso"], params["a.data"])
+    params.update()
+    image = mi.render(s, params, seed=0, spp=1)
+    dr.backward(dr.sum(image * mi.TensorXf(weights.astype(np.float32)), axis=None))
+    g_iso = float(np.array(dr.grad(params["a.iso"])).ravel()[0])
+    g_data = np.array(dr.grad(params["a.data"]))
+    dr.disable_grad(params["a.iso"], params["a.data"])
+    params.update()
+    assert g_iso == pytest.approx(expected["iso"], rel=1e-3)
+    assert float((g_data * SMOOTH).sum()) == pytest.approx(expected["smooth"], rel=1e-3)
+
+
+def test04_primal_unchanged_by_gradients(mi, dr):
+    """Attached quantities enter as x - detach(x): the image with gradients enabled is
+    the image without, bit for bit."""
+    s, params = scene(mi, "isodirect", "smooth")
+    plain = np.array(mi.render(s, seed=0, spp=1))
+    dr.enable_grad(params["a.iso"])
+    params.update()
+    attached = np.array(mi.render(s, params, seed=0, spp=1))
+    dr.disable_grad(params["a.iso"])
+    params.update()
+    assert np.array_equal(plain, attached)
