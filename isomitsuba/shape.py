@@ -521,8 +521,8 @@ class IsoSurface:
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
 
-    def compute_surface_interaction(self, ray, pi, ray_flags=0, recursion_depth=0,
-                                    active=True):
+    def compute_surface_interaction(self, ray, pi, ray_flags=int(mi.RayFlags.All),
+                                    recursion_depth=0, active=True):
         """Surface interaction at the preliminary hit ``pi``; normals point out of the
         inside (to lower values for ``inside="above"``, to higher for ``"below"``)."""
         active = mi.Bool(active) & pi.is_valid()
@@ -559,6 +559,8 @@ class IsoSurface:
         si.wavelengths = ray.wavelengths
         if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
             si = attach.attach(self, ray, si, active)
+        if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
+            si.p_err = self.hit_error(si, active)
         return si
 
     def hit_error(self, si, active=True):
