@@ -45,8 +45,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .cell.normals import exact_gradient, interpolated_gradient, virtual_voxel_gradient
-from .traversal.dda import CORNERS, gather
+from .grid import trilinear
+from .normals.exact import exact_gradient
 
 
 def enabled(iso) -> bool:
@@ -60,7 +60,7 @@ def enabled(iso) -> bool:
 def vertex_gradients(values, shape_xyz):
     """Central-difference gradients at every node (one-sided at the border), flat
     ``3 * node + axis`` in grid units: the ``grid`` normals' gradient grid, computed by
-    gathers so that it stays attached to ``values`` (cf. ``cell.normals.vertex_gradients``,
+    gathers so that it stays attached to ``values`` (cf. ``normals.grid.vertex_gradients``,
     its numpy twin for the detached store)."""
     nx, ny, nz = shape_xyz
     index = dr.arange(mi.UInt32, 3 * nx * ny * nz)
@@ -81,26 +81,6 @@ def vertex_gradients(values, shape_xyz):
         mi.Float(step)
 
 
-def _field_gradient(iso, grid, cell, u, p_grid, active):
-    """The normals mode's gradient (grid units) at ``p_grid`` in ``cell``, read from
-    ``grid`` (attached buffers); the same formulas as ``IsoSurface._gradient``."""
-    if iso.normals == "grid":
-        nx, ny, _ = iso.volume.shape_xyz
-        base = grid.node_index(cell)
-        g = [[gather(grid.gradients, 3 * (base + (i + nx * (j + ny * k))) + a, active)
-              for a in range(3)] for i, j, k in CORNERS]
-        return mi.Vector3f(interpolated_gradient(g, u))
-    if iso.normals == "smooth":
-        return mi.Vector3f(virtual_voxel_gradient(lambda q: grid.sample(q, active), p_grid))
-    return mi.Vector3f(exact_gradient(grid.corners(cell, 0, active), u))
-
-
-def _trilinear(c, u):
-    x = [dr.lerp(c[2 * m], c[2 * m + 1], u.x) for m in range(4)]
-    y = [dr.lerp(x[2 * m], x[2 * m + 1], u.y) for m in range(2)]
-    return dr.lerp(y[0], y[1], u.z)
-
-
 def attach(iso, ray, si, active):
     """``si`` (a detached hit of ``iso`` along ``ray``) with ``t``, ``p``, ``n`` and the
     shading frame attached to the shape's parameters (see the module docstring)."""
@@ -114,16 +94,14 @@ def attach(iso, ray, si, active):
     grid = replace(iso._grid, values=data,
                    gradients=(vertex_gradients(data, iso.volume.shape_xyz)
                               if iso.normals == "grid" else iso._grid.gradients))
-    nx, ny, _ = iso.volume.shape_xyz
-    idx = si.prim_index
-    cell = mi.Vector3i(idx % nx, (idx // nx) % ny, idx // (nx * ny))
+    cell = grid.cell_of(si.prim_index)
 
     # ---- Hit point: the root's motion along the fixed ray (implicit function theorem)
     p0 = mi.Point3f(dr.detach(si.p))
     x0 = to_grid @ p0
     u0 = mi.Vector3f(x0) - mi.Vector3f(cell)
     corners = grid.corners(cell, parameters["iso"], active)
-    f = _trilinear(corners, u0)
+    f = trilinear(corners, u0)
     slope = dr.dot(dr.detach(mi.Vector3f(exact_gradient(corners, u0))),
                    dr.detach(to_grid) @ mi.Vector3f(ray.d))
     dt = dr.select(active & (slope != 0), -(f - dr.detach(f)) / slope, 0)
@@ -133,7 +111,8 @@ def attach(iso, ray, si, active):
     # ---- Normal: the normals mode's formula at the attached point, attached data
     x = to_grid @ mi.Point3f(si.p)
     u = mi.Vector3f(x) - mi.Vector3f(cell)
-    grad = _field_gradient(iso, grid, cell, u, mi.Vector3f(x), active)
+    grad = mi.Vector3f(iso.normal_estimator.gradient(grid, cell, u, mi.Vector3f(x),
+                                                     parameters["iso"], active))
     if iso.inside == "below":
         grad = -grad
     n = dr.normalize(to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))

@@ -12,9 +12,9 @@ The check runs in ``mi.render``, in ``Integrator.render`` (Mitsuba's C++ integra
 ``ADIntegrator.render`` / ``render_forward`` / ``render_backward`` (its Python
 integrators), which :func:`install` wraps once per variant: ``mi.render``,
 ``integrator.render`` and the command line all go through them. Scenes without
-iso-surfaces, and the project's integrators (those defined in
-``isomitsuba.integrators``; an ``isoaov`` with a nested integrator only if the nested
-one is iso-aware too), are not affected. Iso-surfaces inside a ``shapegroup`` (placed
+iso-surfaces, the project's integrators (an ``isoaov`` with a nested integrator only if
+the nested one is iso-aware too) and Python integrators of the user's (which may call
+:mod:`.bridge`) are not affected. Iso-surfaces inside a ``shapegroup`` (placed
 by ``instance`` shapes) are refused for every integrator: the bridge cannot reach them.
 The cost is a Python loop over ``scene.shapes()`` per render call (and an
 ``mi.traverse`` of scenes with instances).
@@ -59,8 +59,11 @@ def _class_name(integrator) -> str:
 
 
 def iso_aware(integrator) -> bool:
-    """Whether ``integrator`` intersects iso-surfaces (through the bridge)."""
-    if not type(integrator).__module__.startswith("isomitsuba."):
+    """Whether ``integrator`` may see iso-surfaces: not one of Mitsuba's own (its C++
+    plugins and ``mitsuba.ad.integrators``, which trace the native scene only). A
+    Python integrator of the user's is given the benefit of the doubt (it may call the
+    bridge); the project's ``isoaov`` is checked for its nested integrator."""
+    if type(integrator).__module__.split(".")[0] == "mitsuba":
         return False
     nested = getattr(integrator, "nested", None)
     return nested is None or iso_aware(nested)
