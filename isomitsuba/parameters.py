@@ -84,9 +84,10 @@ def parameters_changed(standin, keys):
         matrix = np.array(dr.detach(values["to_world"].matrix), dtype=np.float64)
         iso.set_to_world(mi.ScalarTransform4d(matrix.reshape(4, 4)))
         place_mesh(standin)
-    if "iso" in keys or "data" in keys:
+    if "iso" in keys:
         # The traversal reads its own (opaque, detached) copy; the parameter object, and
-        # gradients enabled on it, reach the hit through isomitsuba.attach
+        # gradients enabled on it, reach the hit through isomitsuba.attach. (A data
+        # change keeps the current iso-value: set_data re-applies it.)
         iso.set_iso(float(dr.detach(values["iso"])[0]))
 
 

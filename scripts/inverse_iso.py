@@ -1,7 +1,7 @@
 """Inverse rendering of an iso-surface with Mitsuba's own tools: ``mi.ad.Adam`` over
 ``mi.traverse`` parameters, gradients through ``mi.render(scene, params)``.
 
-    .venv/bin/python scripts/inverse_iso.py [--iterations 60] [--out docs/inverse.md]
+    .venv/bin/python scripts/inverse_iso.py [--iterations 100] [--out docs/inverse.md]
 
 Two problems on a blob (a ball with two bumps, 32^3 samples), three views (front, side,
 top, 64 x 64, one pixel-centre ray per pixel), ``isodirect`` Phong under a point light:
@@ -32,6 +32,7 @@ REPO = Path(__file__).resolve().parent.parent
 N = 32
 VIEWS = {"front": [0.2, -3.2, 0.6], "side": [3.2, 0.3, 0.5], "top": [0.3, 0.4, 3.2]}
 ISO_TARGET, ISO_START = 0.30, 0.15
+ISO_LR, FIELD_LR = 0.005, 0.005
 C_TARGET = np.array([0.06, -0.05, 0.04, 0.03])
 
 
@@ -99,7 +100,7 @@ def save_row(mi, images, path):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--iterations", type=int, default=60)
+    parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--out", default=str(REPO / "docs" / "inverse.md"))
     args = parser.parse_args()
     isomitsuba.set_variant("llvm_ad_rgb")
@@ -132,12 +133,12 @@ def main():
 
     losses, values, seconds = optimise(mi, dr, s, params, targets, "iso",
                                        mi.Float(ISO_START), apply_iso, args.iterations,
-                                       lr=0.01)
+                                       lr=ISO_LR)
     save_row(mi, renders(mi, s), img_dir / "iso_after.png")
     iso_found = float(values[-1][0])
     lines += ["## (a) The iso-value", "",
               f"Target {ISO_TARGET}, start {ISO_START}: after {args.iterations} Adam "
-              f"steps (lr 0.01) iso = **{iso_found:.4f}** (error "
+              f"steps (lr {ISO_LR}) iso = **{iso_found:.4f}** (error "
               f"{abs(iso_found - ISO_TARGET):.2g}), loss {losses[0]:.3g} -> "
               f"{losses[-1]:.3g}, {seconds:.1f} s.", "",
               "| | front, side, top |", "|---|---|",
@@ -173,13 +174,13 @@ def main():
 
     losses, values, seconds = optimise(mi, dr, s, params, targets, "c",
                                        mi.Float(np.zeros(len(basis))), apply_field,
-                                       args.iterations, lr=0.005)
+                                       args.iterations, lr=FIELD_LR)
     save_row(mi, renders(mi, s), img_dir / "field_after.png")
     c_found = values[-1]
     lines += ["## (b) A smooth perturbation of the samples", "",
               "`data = base + sum_k c_k B_k`, four smooth basis fields (cos(pi x/2) "
               "cos(pi z/2), sin(pi x/2), sin(pi z/2), cos(pi y)); Adam over `c` "
-              "(lr 0.005), the samples written through `params['blob.data']` each step.",
+              f"(lr {FIELD_LR}), the samples written through `params['blob.data']` each step.",
               "",
               f"Target c* = {np.round(C_TARGET, 4).tolist()}, start 0: found "
               f"c = **{np.round(c_found, 4).tolist()}** (max error "
