@@ -9,19 +9,31 @@ directly (no triangle mesh in between).
      - Description
    * - filename
      - string
-     - Volume file: ``.den`` (VolPack), ``.vol`` (Mitsuba grid volume), ``.npy``, NRRD
-       (``.nrrd``, ``.nhdr``), NIfTI (``.nii``, ``.nii.gz``), raw
-       (``name_WxHxD_dtype.raw``) or a DICOM series (a folder or one of its files); see
-       ``docs/volumes.md``. Relative paths are resolved like any Mitsuba file. Exactly
-       one of ``filename`` and ``data`` is required.
+     - Volume file in any format of ``docs/volumes.md``: ``.den`` (VolPack), ``.vol``
+       (Mitsuba grid volume), ``.npy``, ``FILE.npz:array``, NRRD, NIfTI and nibabel's
+       other formats, raw (``name_WxHxD_dtype.raw``), a DICOM series (a folder or one
+       of its files), MetaImage, TIFF, HDF5 ``FILE.h5:/dataset``. Relative paths are
+       resolved like any Mitsuba file. Exactly one of ``filename`` and ``data`` is
+       required.
    * - dims, dtype, byteorder
      - string
      - Raw files only, when the name does not say (``name_WxHxD_dtype.raw``):
-       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``, ``uint16``, ``float32``,
-       ...) and ``"<"`` / ``">"``. (Default: from the file name)
+       ``"X,Y,Z"`` (or ``"XxYxZ"``) samples, a numpy dtype name (``uint8``,
+       ``uint16``, ``float32``, ...) and ``"<"`` / ``">"``. (Default: from the name)
    * - channel
      - integer
-     - NRRD / NIfTI files with several channels: the one to use. (Default: refused)
+     - Files with several channels (NRRD, NIfTI, TIFF, MetaImage, ...): the one to
+       use. (Default: refused)
+   * - nan
+     - float or string
+     - The value of NaN / +-inf samples, e.g. the background outside a resampled
+       scan's field of view, or ``"min"``: the smallest finite sample. (Default: such
+       samples are refused)
+   * - cap
+     - boolean
+     - Close surfaces that reach the grid boundary: the volume is padded by one node
+       of its minimum on every side (one grid step further out), for every method and
+       traversal; the valid iso-values stay the same. (Default: false)
    * - data
      - tensor
      - Samples in tensor order (Z, Y, X), e.g. ``mi.TensorXf(array)`` in a Python dict.
@@ -30,8 +42,9 @@ directly (no triangle mesh in between).
      - Iso-value; must lie strictly inside the data range. (Default: middle of the range)
    * - spacing
      - float or vector
-     - Node spacing along (X, Y, Z) in object units, for anisotropic voxels; overrides
-       the file's. (Default: from the file, else 1)
+     - Node spacing along (X, Y, Z) in object units, for anisotropic voxels (one
+       number, a vector, or a string ``"1,1,2"``); overrides the file's. (Default: from
+       the file, else 1)
    * - method
      - string
      - Intersection method: ``marmitt`` (exact: split at the cubic's extrema, refine),
@@ -61,7 +74,7 @@ directly (no triangle mesh in between).
      - integer
      - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
        cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
-       (Default: 2, the fastest on BrainSmall in ``scripts/bench_core.py``)
+       (Default: 2, chosen in ``docs/results-core.md``)
    * - depth
      - integer
      - ``octree`` only: levels below the root, nodes of 2^depth ... 2 cells. (Default: 4)
@@ -137,7 +150,7 @@ import numpy as np
 
 from . import attach
 from .cell import make_method
-from .grid import CORNERS, GridStore, trilinear, upload
+from .grid import CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload
 from .normals import make_normals
 from .normals.exact import exact_gradient
 from .errors import ParameterError, check_choice
@@ -214,6 +227,14 @@ class IsoSurface:
     def _build_grid(self) -> GridStore:
         """Upload what the chosen normal estimator and traversal read, once per volume."""
         v = self.volume.data
+        # ---- float32 extremes: samples beyond [2^-32, 2^32] in magnitude are scaled by
+        # a power of two (exact, and a no-op for ordinary data) so that corner
+        # differences, cubic coefficients and squared gradients stay finite; the
+        # iso-value is scaled alike (set_iso)
+        lo, hi = self.volume.value_range
+        self._value_scale = float(pow2_scale(max(abs(lo), abs(hi)), -VALUE_EXP, VALUE_EXP))
+        if self._value_scale != 1.0:
+            v = v * np.float32(self._value_scale)
         extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
         grid = GridStore(values=upload(v), shape_xyz=self.volume.shape_xyz, **extra)
         # Min-max bricks on the CPU, built per size on first use: the clip box of every
@@ -284,14 +305,17 @@ class IsoSurface:
         rays are clipped.
         """
         self._iso_value = self.volume.check_iso(iso)
-        self._iso = dr.opaque(mi.Float, self._iso_value)
-        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), self._iso_value,
+        # In the grid store's units (scaled like the samples: _build_grid)
+        iso_grid = self._iso_value if self._value_scale == 1.0 else \
+            float(np.float32(self._iso_value) * np.float32(self._value_scale))
+        self._iso = dr.opaque(mi.Float, iso_grid)
+        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), iso_grid,
                               OCCUPIED_BRICK, self.volume.shape_xyz)
         if dr.is_jit_v(mi.Float):
             self._occupied = (dr.opaque(mi.Vector3d, lo), dr.opaque(mi.Vector3d, hi))
         else:
             self._occupied = (mi.Vector3d(lo), mi.Vector3d(hi))
-        self.grid_traversal.set_iso(self._iso_value)
+        self.grid_traversal.set_iso(iso_grid)
 
     def bind(self, shape):
         """Report hits as belonging to ``shape`` (the native stand-in in 3.9.1)."""

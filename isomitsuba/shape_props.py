@@ -62,6 +62,10 @@ class IsoSurfaceArgs:
     inside: str = "above"        # the side of the iso-value that is inside (INSIDE)
 
 
+# Parameters renamed when every reader option got one spelling (issue 14): old -> new
+RENAMED = {"dimensions": "dims", "shape_xyz": "dims"}
+
+
 def check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
     valid = parameters()
@@ -72,6 +76,9 @@ def check_unknown(props):
     for key in props.keys():
         if key in valid or key in bsdfs:
             continue
+        if key in RENAMED:
+            raise ParameterError(f'isosurface: parameter "{key}" is now called '
+                                 f'"{RENAMED[key]}" (same value, "X,Y,Z")')
         raise ParameterError(
             f'isosurface: unknown parameter "{key}"; valid parameters: '
             f'{", ".join(valid)} and a nested <bsdf>')

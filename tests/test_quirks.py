@@ -65,6 +65,34 @@ def test05_ct_air_tissue_bone():
     assert any(100 < v < 600 for v in found), found
 
 
+def test05b_label_map_with_many_labels():
+    """40 labels in blocks (piecewise constant): midpoints between levels, background
+    first; the same values with noise (an integer intensity image) get Otsu."""
+    rng = np.random.default_rng(4)
+    blocks = rng.permutation(np.arange(216) % 40 + 1).reshape(6, 6, 6)   # every label
+    labels = np.pad(np.kron(blocks, np.ones((6, 6, 6))), ((0, 0), (0, 0), (0, 6)))
+    s = suggest(labels.astype(np.float32))
+    assert s[0].value == 0.5 and "label map: 41 distinct values" in s[0].how
+    assert [x.value for x in s] == [k + 0.5 for k in range(40)]
+    noisy = np.round(labels + rng.normal(0, 3, labels.shape)).astype(np.float32)
+    assert "Otsu" in suggest(noisy)[0].how
+
+
+TEMPLATES = Path("/usr/share/mricron/templates")
+
+
+@pytest.mark.skipif(not (TEMPLATES / "aal.nii.gz").exists(),
+                    reason="Debian's mricron-data is not installed")
+def test05c_mricron_atlas_and_template():
+    """Real files (Debian's mricron-data): the AAL atlas is a label map (first
+    suggestion 0.5, between background and the first label); the ch2 MRI template is
+    an intensity image (Otsu, between 8-bit levels)."""
+    atlas = suggest(read_volume(TEMPLATES / "aal.nii.gz").data)
+    assert atlas[0].value == 0.5 and "label map" in atlas[0].how
+    ch2 = suggest(read_volume(TEMPLATES / "ch2.nii.gz").data)
+    assert "Otsu" in ch2[0].how and ch2[0].value % 1 == 0.5
+
+
 # ------------------------------------------------------------------ nan
 def test06_nan_option_fills_and_counts(tmp_path):
     data = np.ones((4, 5, 6), np.float32)
@@ -81,6 +109,11 @@ def test06_nan_option_fills_and_counts(tmp_path):
     assert v.with_geometry(spacing=2).nonfinite == 31
     with pytest.raises(VolumeDataError, match=r"nan must be a finite"):
         Volume(data, nan=float("inf"))
+    assert read_volume(path, nan="min").nan == 1.0          # the only finite value
+    from isomitsuba.volume.volume import NonFiniteError
+    with pytest.raises(NonFiniteError) as e:
+        read_volume(path)
+    assert e.value.count == 31 and str(e.value).startswith(str(path))
     assert np.isnan(data[0]).all()          # the caller's array is left alone
 
 
@@ -94,8 +127,13 @@ def test07_nan_through_the_cli_and_nifti(tmp_path, capsys):
     affine[:3, 3] = (32, -40, -16)
     path = tmp_path / "anatomical.nii"
     nib.save(nib.Nifti1Image(data, affine), str(path))
-    assert main(["info", str(path)]) == 2
+    assert main(["info", str(path)]) == 0           # described, with the count
+    assert ("11520 NaN/inf, counted below as the minimum finite sample 0: render with "
+            "--nan VALUE (or --nan min)") in capsys.readouterr().out
+    assert main(["render", str(path), "-o", "/nonexistent/x.exr"]) == 2
     assert "give the option --nan VALUE" in capsys.readouterr().err
+    assert main(["info", str(path), "--nan", "min"]) == 0
+    assert "11520 NaN/inf read as 0 (--nan)" in capsys.readouterr().out
     assert main(["info", str(path), "--nan", "0"]) == 0
     out = capsys.readouterr().out
     assert "11520 NaN/inf read as 0 (--nan)" in out
@@ -123,6 +161,12 @@ def test08_cli_errors_spell_cli_flags(tmp_path, capsys):
     assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--spacing",
                  "1,1,2"]) == 0
     assert "spacing     1, 1, 2" in capsys.readouterr().out
+    assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--origin",
+                 "1,-2,3"]) == 0
+    assert "origin      1, -2, 3" in capsys.readouterr().out
+    assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--origin",
+                 "5"]) == 2
+    assert "--origin must be three numbers X,Y,Z" in capsys.readouterr().err
     assert main(["info", str(raw), "--dims", "6,5", "--dtype", "int8"]) == 2
     assert "isomitsuba: error: --dims must be integers X,Y,Z" in capsys.readouterr().err
     assert main(["info", str(raw), "--dims", "6,5,4", "--dtype", "int8", "--spacing",
@@ -138,6 +182,7 @@ def test09_scene_parameters_spelled_alike(tmp_path):
     v = load_volume({"filename": str(path), "dims": "6x5x4", "dtype": "int8",
                      "spacing": "1,1,2"})
     assert v.shape_xyz == (6, 5, 4) and v.spacing == (1.0, 1.0, 2.0)
+    assert load_volume({"data": np.zeros((2, 2, 2)), "origin": "1,2,3"}).origin == (1, 2, 3)
     capped = load_volume({"filename": str(path), "dims": "6,5,4", "dtype": "int8",
                           "cap": "true"})
     assert capped.shape_xyz == (8, 7, 6) and capped.origin == (-1.0, -1.0, -1.0)
@@ -176,14 +221,8 @@ def test12_capped_geometry():
 
 
 @pytest.fixture(scope="module")
-def shape_mod():
-    from isomitsuba.preflight import check_llvm
-    try:
-        check_llvm()
-    except RuntimeError as e:
-        pytest.skip(str(e))
-    import isomitsuba
-    isomitsuba.set_variant("llvm_ad_rgb")
+def shape_mod(variant):
+    """isomitsuba.shape, with the test variant set (tests/conftest.py)."""
     from isomitsuba import shape
     return shape
 

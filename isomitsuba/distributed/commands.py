@@ -72,6 +72,70 @@ def add_sweep(sub, default_variant: str):
     return p
 
 
+def add_render_options(render):
+    """``--cluster`` and ``--bricks`` (plus ``--level`` / ``--memory`` for Zarr) on the
+    ``render`` subcommand."""
+    g = render.add_argument_group("distributed (Dask)")
+    g.add_argument("--bricks", metavar="X,Y,Z",
+                   help="split each iso-surface's volume into X x Y x Z bricks traced on "
+                        "the cluster, hits composited here (one sensor, one pass)")
+    g.add_argument("--cluster", default=None, help=CLUSTER_HELP + " (with --bricks)")
+    add_zarr_options(g, " (with --bricks)")
+
+
+def add_zarr_options(parser, when=""):
+    """``--level`` and ``--memory``: which pyramid level of a Zarr / OME-Zarr store."""
+    parser.add_argument("--level", type=int, default=None,
+                        help=f"Zarr / OME-Zarr pyramid level{when} (default 0, the finest)")
+    parser.add_argument("--memory", default=None, metavar="BYTES",
+                        help=f"the finest Zarr level whose float32 samples fit in BYTES, "
+                             f"e.g. 2GiB{when}")
+
+
+def zarr_options(args) -> dict:
+    """``--level`` / ``--memory`` as reader options (only those given)."""
+    out = {"level": args.level, "memory": _bytes(args.memory)}
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def _bytes(text):
+    if text is None:
+        return None
+    from dask.utils import parse_bytes
+    try:
+        return parse_bytes(text)
+    except (ValueError, TypeError):
+        raise ParameterError(f"--memory expects a size such as 2GiB or 500MB, got "
+                             f"{text!r}") from None
+
+
+def run_render_bricks(args, params: dict, out_exr: Path) -> int:
+    """``render --bricks``: one sensor, composited on this client, written whole."""
+    import time
+
+    from .composite import render_bricks
+    from .sweep import _write_whole, as_record
+
+    if args.passes != 1:
+        raise ParameterError("--passes does not combine with --bricks (one pass per frame)")
+    try:
+        sensor = int(args.sensor)
+    except ValueError:
+        raise ParameterError(f"--bricks renders one sensor: -s expects one index, got "
+                             f"{args.sensor!r}") from None
+    t0 = time.perf_counter()
+    bitmap = render_bricks(args.scene, args.bricks, sensor=sensor, cluster=args.cluster,
+                           level=args.level, memory=_bytes(args.memory),
+                           variant=args.variant, **params)
+    seconds = time.perf_counter() - t0
+    _write_whole(as_record(bitmap), out_exr)
+    print(f"isomitsuba: rendered {args.scene} in {args.bricks} bricks in {seconds:.2f} s "
+          f"(cluster start, brick reads and JIT compilation included)")
+    print(f"isomitsuba: wrote {out_exr} (linear float EXR) and "
+          f"{out_exr.with_suffix('.png')} (sRGB 8-bit preview)")
+    return 0
+
+
 def run_sweep(args) -> int:
     from ..cli import _parse_sensors
     from .sweep import sweep

@@ -22,7 +22,7 @@ Workers load the scene once and keep it (:mod:`.worker`): each frame only moves 
 sensor (its ``to_world``, through ``mi.traverse``) and, when the scene takes ``$iso``
 in every iso-surface and nowhere else, sets the iso-value with
 :meth:`IsoSurface.set_iso`; both are opaque kernel inputs, so a worker compiles its
-kernels once. Other swept parameters are baked into the scene: a worker reloads it when
+kernels once (and one more the first time the sensor moves; docs/distributed.md). Other swept parameters are baked into the scene: a worker reloads it when
 they change (it keeps the last two scenes). Dask schedules the frames, retries a
 failed task ``retries`` times and re-runs tasks lost with a killed worker.
 """
@@ -213,14 +213,32 @@ def render_frame(job: dict) -> dict:
     spp = sensor.sampler().sample_count()
     bitmap, _ = _render_passes(scene, sensor, split_samples(spp, 1),
                                Progress(1, stream=io.StringIO()), "")
-    seconds = time.perf_counter() - t0
-    names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
-    return {"image": np.array(bitmap, dtype=np.float32), "names": names,
-            "format": bitmap.pixel_format().name, "seconds": seconds,
+    return {**as_record(bitmap), "seconds": time.perf_counter() - t0,
             "worker": worker.report()}
 
 
+def as_record(bitmap) -> dict:
+    """A film's ``mi.Bitmap`` as plain data (sent back from workers; see _write_whole):
+    the (H, W, C) float32 image, its channel names and pixel format."""
+    names = [bitmap.struct_()[c].name for c in range(bitmap.channel_count())]
+    return {"image": np.array(bitmap, dtype=np.float32), "names": names,
+            "format": bitmap.pixel_format().name}
+
+
 # ------------------------------------------------------------------ the client
+def _frame_error(e, frame):
+    """What a failed frame raises: bad input as its own type with the frame named; a
+    worker that kept dying on it (Dask's KilledWorker) as a ClusterError."""
+    from distributed import KilledWorker
+    where = f"frame {frame.index} ({frame.path})"
+    if isinstance(e, KilledWorker):
+        return ClusterError(f"{where}: the workers rendering it died (out of memory? give "
+                            f"the workers more memory or render fewer pixels)")
+    if isinstance(e, ValueError):
+        return type(e)(f"{where}: {e}")
+    return e
+
+
 @dataclass
 class SweepResult:
     """What a sweep did: frames written and skipped (paths), seconds per written frame
@@ -306,8 +324,7 @@ def sweep(scene, output, defines=None, *, sensors=(0,), orbit=None, axis=(0, 0, 
                 try:
                     out = future.result()
                 except Exception as e:
-                    raise type(e)(f"frame {frame.index} ({frame.path}): {e}") from e \
-                        if isinstance(e, ValueError) else e
+                    raise _frame_error(e, frame) from e
                 _write_whole(out, frame.path)
                 bar.finish()
                 bar.clear()

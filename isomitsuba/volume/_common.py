@@ -7,6 +7,7 @@ than that), and only then allocate. These helpers keep the messages alike.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import os
 from contextlib import contextmanager
@@ -129,19 +130,26 @@ def decompress(path, fileobj, encoding: str, n_bytes: int, *, at_most=False) -> 
 
 @contextmanager
 def naming(path) -> Iterator[None]:
-    """Prefix a :class:`VolumeDataError` raised inside with the file's path."""
+    """Prefix a :class:`VolumeDataError` raised inside with the file's path (the same
+    type and attributes, e.g. :class:`NonFiniteError`'s ``count``)."""
     try:
         yield
     except VolumeDataError as e:
         if str(e).startswith(f"{path}:"):
             raise
-        raise VolumeDataError(f"{path}: {e}") from e
+        named = copy.copy(e)
+        named.args = (f"{path}: {e}",)
+        raise named from e
 
 
-def make_volume(path, data: np.ndarray, **geometry) -> Volume:
-    """``Volume(data, **geometry)``, with the path in any error."""
+def make_volume(path, data: np.ndarray, source_dtype=None, **geometry) -> Volume:
+    """``Volume(data, **geometry)``, with the path in any error; ``source_dtype`` names
+    the file's sample type where ``data`` was already converted (DICOM slices)."""
     with naming(path):
-        return Volume(data, **geometry)
+        volume = Volume(data, **geometry)
+    if source_dtype is not None:
+        object.__setattr__(volume, "source_dtype", str(np.dtype(source_dtype)))
+    return volume
 
 
 def channel_index(path, n: int, channel: int | None, what: str) -> int:
@@ -181,6 +189,22 @@ def drop_size1(path, shape, what: str, spatial: int = 3) -> tuple[int, ...]:
             f"{path}: expected a {spatial}-D {what}, found {len(shape)}-D with shape "
             f"{tuple(shape)} (size-1 axes beyond {spatial} are dropped)")
     return tuple(kept)
+
+
+# The most a compressed stream can expand: deflate's bound (1032:1); other codecs of
+# the library-read formats (TIFF's LZW, ...) are held to 4096:1
+DEFLATE_RATIO = 1032
+CODEC_RATIO = 4096
+
+
+def check_claim(path, *, claimed: int, stored: int, ratio: int = 1, what: str) -> None:
+    """Refuse a header that claims more sample bytes than ``stored`` bytes can hold
+    (``ratio`` > 1 for compressed data): checked before a library allocates them."""
+    if claimed > stored * ratio:
+        how = "" if ratio == 1 else f" {ratio} times (the most its compression expands)"
+        raise VolumeFormatError(
+            f"{path}: {what} claims {claimed} bytes of samples, more than the {stored} "
+            f"bytes of its data{how} can hold (truncated, or a header that lies)")
 
 
 def library_error(path, what: str, error: Exception) -> VolumeFormatError:
