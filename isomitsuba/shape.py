@@ -85,6 +85,13 @@ directly (no triangle mesh in between).
    * - step
      - float
      - ``march`` only: sampling step in cells. (Default: 0.5)
+   * - inside
+     - string
+     - Which side of the iso-value is the object's inside: ``above`` (values above
+       ``iso``: dense tissue in CT/MRI) or ``below`` (values below: distance fields,
+       ``|p|``). Normals point out of it, so one-sided BSDFs (``diffuse``,
+       ``conductor``) show their front from outside and a ``dielectric`` holds its
+       glass inside. (Default: ``above``)
    * - to_world
      - transform
      - Object-to-world transform. Object space is the volume's own frame: node
@@ -101,7 +108,16 @@ The properties are parsed once into typed values (:mod:`isomitsuba.shape_props`)
 ``IsoSurface(props)`` is ``IsoSurface.from_props(props)``, and the constructor also
 takes the typed values directly (``IsoSurface(volume, iso=..., method=..., ...)``).
 
-Normals face the lower-value side of the iso-surface (``n = -grad f / |grad f|``).
+Normals point out of the inside (``n = -grad f / |grad f|`` for ``inside="above"``, the
+default: towards lower values; ``+grad f / |grad f|`` for ``"below"``).
+
+``mi.traverse(scene)`` lists ``ID.iso``, ``ID.data``, ``ID.to_world`` and the BSDF's
+parameters (``ID``: the shape's id); ``params.update()`` applies them
+(:mod:`isomitsuba.parameters`). In ``llvm_ad_*`` variants they are differentiable:
+``mi.render(scene, params)`` then ``dr.forward`` / ``dr.backward`` through ``isodirect``,
+``isopath`` and ``isoaov``; the intersection is detached and the hit point and normal
+re-attached by the implicit function theorem (:mod:`isomitsuba.attach`). **Silhouettes
+and other visibility changes are not differentiated** (``docs/differentiable.md``).
 
 In XML::
 
@@ -132,13 +148,15 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import attach
 from .cell import make_method
 from .grid import (CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload,
                    upload_samples)
 from .normals import make_normals
 from .normals.exact import exact_gradient
-from .shape_props import (METHOD_PARAMETERS, PARAMETERS, READER_PARAMETERS,  # noqa: F401
-                          IsoSurfaceArgs, parse_props, to_world_matrix)
+from .errors import ParameterError, check_choice
+from .shape_props import (INSIDE, METHOD_PARAMETERS, PARAMETERS,  # noqa: F401
+                          READER_PARAMETERS, IsoSurfaceArgs, parse_props, to_world_matrix)
 from .traversal import TRAVERSALS, make_traversal  # noqa: F401  (TRAVERSALS: re-export)
 from .traversal.macrocell import DEFAULT_BRICK, MinMaxBricks, occupied_box  # noqa: F401
 from .volume import Volume
@@ -167,12 +185,12 @@ class IsoSurface:
     """
 
     def __init__(self, volume, *, iso=None, method="marmitt", normals="exact",
-                 traversal="macrocell", to_world=None):
+                 traversal="macrocell", to_world=None, inside="above"):
         if isinstance(volume, dict) or isinstance(volume, getattr(mi, "Properties", ())):
             args = parse_props(volume)
-            volume, iso, method, normals, traversal, to_world = (
+            volume, iso, method, normals, traversal, to_world, inside = (
                 args.volume, args.iso, args.method, args.normals, args.traversal,
-                args.to_world)
+                args.to_world, args.inside)
         self.volume = volume if isinstance(volume, Volume) else Volume(np.asarray(volume))
         self.cell_method = make_method(method) if isinstance(method, str) else method
         self.normal_estimator = make_normals(normals) if isinstance(normals, str) else normals
@@ -181,36 +199,19 @@ class IsoSurface:
         self.method = self.cell_method.name
         self.normals = self.normal_estimator.name
         self.traversal = self.grid_traversal.name
+        self.inside = check_choice("inside", str(inside), INSIDE)
         lo, hi = self.volume.value_range
         iso = self.volume.check_iso(0.5 * (lo + hi) if iso is None else iso)
 
-        # ---- Placement: grid space -> object space (spacing) -> world (to_world)
-        self._grid_to_world_s = mi.ScalarTransform4d(to_world_matrix(to_world)) @ \
-            mi.ScalarTransform4d(self.volume.grid_to_object())
-        # Opaque, so that moving the shape does not bake constants into the kernel. The
-        # ray setup runs in float64: a camera ~200 cells away would otherwise lose
-        # ~1e-5 cells to rounding before the traversal even starts. Suffixes: 64 for
-        # float64 transforms, 32 for float32 ones, _s for the scalar (CPU) original.
-        self._to_grid64 = mi.Transform4d(self._grid_to_world_s.inverse())
-        self._grid_to_world32 = mi.Transform4f(
-            np.array(self._grid_to_world_s.matrix, dtype=np.float32))
-        self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
-        self._to_grid32 = mi.Transform4f(np.array(self._grid_to_world_s.inverse().matrix,
-                                                  dtype=np.float32))
-        dr.make_opaque(self._to_grid64, self._grid_to_world32, self._grid_to_world64,
-                       self._to_grid32)
-
-        # The largest world length of a unit grid step (spectral norm), for hit_error
-        self._stretch = float(np.linalg.norm(
-            np.array(self._grid_to_world_s.matrix, dtype=np.float64)[:3, :3], 2))
-        # World distance a spawned ray needs beyond 2 hit_error (see cell/base.py)
-        self.spawn_floor = self.cell_method.spawn_floor * self._stretch
+        self.set_to_world(to_world)
         self._grid = self._build_grid()
         # Iterations a traversal loop may take (opaque: no kernel per grid size); a lane
         # that reaches it ends with no hit and is counted (traversal_exhausted)
         self.step_budget = self.grid_traversal.step_budget(self.volume.shape_xyz)
         self._budget = dr.opaque(mi.UInt32, self.step_budget)
         self.set_iso(iso)
+        # mi.traverse parameters (isomitsuba.parameters), made when first traversed
+        self.parameters = None
         # Hits report this shape pointer (the stand-in in 3.9.1); none until bound
         self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
         self._shape_ptr = self._no_shape
@@ -221,7 +222,7 @@ class IsoSurface:
         the module doc; :func:`~isomitsuba.shape_props.parse_props` checks them)."""
         args: IsoSurfaceArgs = parse_props(props)
         return cls(args.volume, iso=args.iso, method=args.method, normals=args.normals,
-                   traversal=args.traversal, to_world=args.to_world)
+                   traversal=args.traversal, to_world=args.to_world, inside=args.inside)
 
     # ------------------------------------------------------------------ setup
     def _build_grid(self) -> GridStore:
@@ -245,6 +246,46 @@ class IsoSurface:
         self.grid_traversal.build(v, self._bricks)
         dr.eval(grid.values, grid.gradients)
         return grid
+
+    def set_to_world(self, to_world=None):
+        """Place the grid: grid space -> object space (spacing) -> world (``to_world``,
+        a transform or 4x4 matrix; None: identity). Every placement is an opaque kernel
+        input, so moving the shape compiles nothing."""
+        self.to_world = mi.ScalarTransform4d(to_world_matrix(to_world))
+        self._grid_to_world_s = self.to_world @ \
+            mi.ScalarTransform4d(self.volume.grid_to_object())
+        # Opaque, so that moving the shape does not bake constants into the kernel. The
+        # ray setup runs in float64: a camera ~200 cells away would otherwise lose
+        # ~1e-5 cells to rounding before the traversal even starts. Suffixes: 64 for
+        # float64 transforms, 32 for float32 ones, _s for the scalar (CPU) original.
+        self._to_grid64 = mi.Transform4d(self._grid_to_world_s.inverse())
+        self._grid_to_world32 = mi.Transform4f(
+            np.array(self._grid_to_world_s.matrix, dtype=np.float32))
+        self._grid_to_world64 = mi.Transform4d(self._grid_to_world_s)
+        self._to_grid32 = mi.Transform4f(np.array(self._grid_to_world_s.inverse().matrix,
+                                                  dtype=np.float32))
+        dr.make_opaque(self._to_grid64, self._grid_to_world32, self._grid_to_world64,
+                       self._to_grid32)
+
+        # The largest world length of a unit grid step (spectral norm), for hit_error
+        self._stretch = float(np.linalg.norm(
+            np.array(self._grid_to_world_s.matrix, dtype=np.float64)[:3, :3], 2))
+        # World distance a spawned ray needs beyond 2 hit_error (see cell/base.py)
+        self.spawn_floor = self.cell_method.spawn_floor * self._stretch
+
+    def set_data(self, data):
+        """Replace the samples (an array or tensor in tensor order (Z, Y, X)), keeping
+        the spacing, origin, placement and iso-value (which must still lie inside the
+        new data range). The grid store and the traversal's structures are rebuilt; for
+        samples of the same shape no kernel is recompiled."""
+        data = np.asarray(data, dtype=np.float32)
+        old = self.volume
+        if data.shape != old.data.shape:
+            raise ParameterError(f"isosurface: new data must have the shape "
+                                 f"{old.data.shape} (Z, Y, X) of the old, got {data.shape}")
+        self.volume = old._derived(data, to_object=old.grid_to_object())
+        self._grid = self._build_grid()
+        self.set_iso(self._iso_value)
 
     @property
     def brick(self) -> int:
@@ -304,8 +345,11 @@ class IsoSurface:
         return 1
 
     def _grid_ray(self, ray):
-        """The ray in grid space, in float64; same parameter t as in world space."""
-        return self._to_grid64 @ mi.Point3d(ray.o), self._to_grid64 @ mi.Vector3d(ray.d)
+        """The ray in grid space, in float64; same parameter t as in world space.
+        Detached: the intersection is not differentiated (see isomitsuba.attach)."""
+        o, d = (dr.detach(ray.o), dr.detach(ray.d)) if dr.is_diff_v(mi.Float) else \
+            (ray.o, ray.d)
+        return self._to_grid64 @ mi.Point3d(o), self._to_grid64 @ mi.Vector3d(d)
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
         """First hit along ``ray`` within ``[0, ray.maxt]`` (``t = inf`` where none)."""
@@ -334,7 +378,12 @@ class IsoSurface:
     def _trace(self, ray, active, box=None):
         """(preliminary intersection, traversal steps, budget exhausted) of ``ray``;
         ``box`` (grid-space corners, per lane) limits the search further to a part of
-        the grid."""
+        the grid. Not differentiated (AD suspended; hits are attached afterwards by
+        isomitsuba.attach)."""
+        with dr.suspend_grad():
+            return self._trace_detached(ray, active, box)
+
+    def _trace_detached(self, ray, active, box=None):
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -389,9 +438,10 @@ class IsoSurface:
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
 
-    def compute_surface_interaction(self, ray, pi, ray_flags=0, recursion_depth=0,
-                                    active=True):
-        """Surface interaction at the preliminary hit ``pi``; normals face lower values."""
+    def compute_surface_interaction(self, ray, pi, ray_flags=int(mi.RayFlags.All),
+                                    recursion_depth=0, active=True):
+        """Surface interaction at the preliminary hit ``pi``; normals point out of the
+        inside (to lower values for ``inside="above"``, to higher for ``"below"``)."""
         active = mi.Bool(active) & pi.is_valid()
         o, d = self._grid_ray(ray)
         # t to float64 accuracy (see _trace), so the point lies on the surface
@@ -402,6 +452,9 @@ class IsoSurface:
         u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
 
         grad = self._gradient(cell, u, mi.Vector3f(p_grid), active)
+        # Out of the inside: down the gradient where values above iso are inside
+        if self.inside == "below":
+            grad = -grad
         n = dr.normalize(self._grid_to_world32 @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
         # A vanishing gradient (flat cell) has no direction: face the ray instead
         n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))
@@ -419,6 +472,10 @@ class IsoSurface:
         si.prim_index = pi.prim_index
         si.time = ray.time
         si.wavelengths = ray.wavelengths
+        if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
+            si = attach.attach(self, ray, si, active)
+        if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
+            si.p_err = self.hit_error(si, active)
         return si
 
     def hit_error(self, si, active=True):

@@ -37,8 +37,12 @@ def parameters() -> tuple:
     (:mod:`isomitsuba.volume.params`)."""
     methods = tuple(sorted({p for m in METHODS.values() for p in m.parameters}))
     return (("filename", "data", "iso", "spacing", "method", "normals", "traversal")
-            + tuple(parameter_owners()) + ("to_world",) + methods + READER_PARAMETERS)
+            + tuple(parameter_owners()) + ("to_world", "inside") + methods
+            + READER_PARAMETERS)
 
+
+# Which side of the iso-value is the inside of the object (normals point away from it)
+INSIDE = ("above", "below")
 
 # As imported (the registries' built-in entries); check_unknown uses parameters()
 PARAMETERS = parameters()
@@ -55,6 +59,7 @@ class IsoSurfaceArgs:
     normals: NormalEstimator
     traversal: Traversal
     to_world: np.ndarray         # object -> world, 4 x 4 float64
+    inside: str = "above"        # the side of the iso-value that is inside (INSIDE)
 
 
 # Parameters renamed when every reader option got one spelling (issue 14): old -> new
@@ -64,10 +69,12 @@ RENAMED = {"dimensions": "dims", "shape_xyz": "dims"}
 def check_unknown(props):
     """Refuse parameters the shape does not know (children such as a BSDF are fine)."""
     valid = parameters()
+    bsdfs = [key for key in props.keys() if isinstance(props[key], mi.BSDF)]
+    if len(bsdfs) > 1:                       # Mitsuba's shapes refuse a second one too
+        raise ParameterError(f"isosurface: only a single BSDF child object can be "
+                             f"specified per shape, got {len(bsdfs)} ({', '.join(bsdfs)})")
     for key in props.keys():
-        if key in valid:
-            continue
-        if isinstance(props[key], mi.BSDF):
+        if key in valid or key in bsdfs:
             continue
         if key in RENAMED:
             raise ParameterError(f'isosurface: parameter "{key}" is now called '
@@ -108,10 +115,11 @@ def parse_props(props) -> IsoSurfaceArgs:
         owners[p].parse(p, value)
     traversal = make_traversal(name, **{p: v for p, v in given.items()
                                         if p in TRAVERSALS[name].parameters})
+    inside = check_choice("inside", str(get(props, "inside", "above")), INSIDE)
     return IsoSurfaceArgs(volume=volume, iso=get(props, "iso"), method=method,
                           normals=normals, traversal=traversal,
-                          to_world=to_world_matrix(get(props, "to_world")))
+                          to_world=to_world_matrix(get(props, "to_world")), inside=inside)
 
 
-__all__ = ["IsoSurfaceArgs", "PARAMETERS", "METHOD_PARAMETERS", "TRAVERSAL_PARAMETERS",
+__all__ = ["IsoSurfaceArgs", "INSIDE", "PARAMETERS", "METHOD_PARAMETERS", "TRAVERSAL_PARAMETERS",
            "READER_PARAMETERS", "parameters", "parse_props", "NORMALS"]
