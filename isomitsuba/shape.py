@@ -128,6 +128,8 @@ themselves (see ``docs/bridge.md``).
 
 from __future__ import annotations
 
+import weakref
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -146,6 +148,11 @@ from .volume import Volume
 # Brick size of the box that rays are clipped to per iso-value (all traversals alike, so
 # that they enter the grid at the same point and stay bit-identical)
 OCCUPIED_BRICK = 2
+
+
+# Grid stores per Volume (while it lives), normal estimator name and variant: (grid
+# store, its min-max bricks, the value scale)
+_GRIDS = weakref.WeakKeyDictionary()
 
 
 class IsoSurface:
@@ -225,7 +232,21 @@ class IsoSurface:
 
     # ------------------------------------------------------------------ setup
     def _build_grid(self) -> GridStore:
-        """Upload what the chosen normal estimator and traversal read, once per volume."""
+        """Upload what the chosen normal estimator and traversal read, once per volume:
+        shapes of one :class:`Volume` (e.g. several iso-surfaces of one file) share the
+        grid store and the min-max bricks (:data:`_GRIDS`); each traversal builds its
+        own structures from the shared bricks."""
+        key = (self.normal_estimator.name, mi.variant())
+        shared = _GRIDS.setdefault(self.volume, {}).get(key)
+        if shared is not None:
+            grid, self._bricks, self._value_scale = shared
+            self.grid_traversal.build(self._bricks.values, self._bricks)
+            return grid
+        grid = self._upload_grid()
+        _GRIDS[self.volume][key] = (grid, self._bricks, self._value_scale)
+        return grid
+
+    def _upload_grid(self) -> GridStore:
         v = self.volume.data
         # ---- float32 extremes: samples beyond [2^-32, 2^32] in magnitude are scaled by
         # a power of two (exact, and a no-op for ordinary data) so that corner

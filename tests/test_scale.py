@@ -234,3 +234,31 @@ def test06_peak_rss_of_a_256_load(tmp_path, dtype):
           f"the samples), after {rss['now'] / 2**20:.1f} MiB; bound {bound / 2**20:.1f} MiB")
     assert rss["now"] >= samples          # the samples are resident once, at least
     assert rss["peak"] <= bound
+
+
+def test07_shapes_of_one_file_share_one_grid_store(mi, dr, tmp_path):
+    """Two iso-surfaces of one file (same reader options) read it once and share the
+    Volume, the device buffer and the min-max bricks; each has its own iso-value and
+    traversal state. Another normal estimator, other reader options or a rewritten
+    file get their own."""
+    from isomitsuba.shape import IsoSurface
+    path = tmp_path / "ball.npy"
+    np.save(path, gyroid_ball(24))
+    a = IsoSurface({"filename": str(path), "iso": 80.5})
+    b = IsoSurface({"filename": str(path), "iso": 120.5, "traversal": "octree"})
+    assert a.volume is b.volume and a._grid is b._grid and a._bricks is b._bricks
+    assert (a.iso, b.iso) == (80.5, 120.5)
+    o, d = parallel_rays(2, 21, 16, [0.1, 0.05, 1.0], -3.0)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    ta = np.array(a.ray_intersect_preliminary(ray).t)
+    tb = np.array(b.ray_intersect_preliminary(ray).t)
+    alone = IsoSurface(np.load(path), iso=120.5, traversal="octree")
+    assert np.array_equal(tb, np.array(alone.ray_intersect_preliminary(ray).t))
+    assert not np.array_equal(ta, tb)
+    c = IsoSurface({"filename": str(path), "iso": 80.5, "normals": "grid"})
+    assert c.volume is a.volume and c._grid is not a._grid
+    d2 = IsoSurface({"filename": str(path), "iso": 80.5, "spacing": 2})
+    assert d2.volume is not a.volume
+    np.save(path, gyroid_ball(24) // 2)                   # a new file: read again
+    e = IsoSurface({"filename": str(path), "iso": 40.5})
+    assert e.volume is not a.volume

@@ -22,6 +22,7 @@ Importing this module needs no Mitsuba variant.
 from __future__ import annotations
 
 import re
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -92,16 +93,41 @@ def load_volume(props) -> Volume:
     if filename is not None:
         dims = get(props, "dims")
         channel = get(props, "channel")
-        volume = read_volume(
-            _resolve(str(filename)), spacing=spacing, origin=origin, nan=nan,
+        path = _resolve(str(filename))
+        options = dict(
+            spacing=spacing, origin=origin, nan=nan,
             dims=None if dims is None else _numbers("dims", dims, 3, int),
             dtype=get(props, "dtype"), byteorder=get(props, "byteorder"),
             channel=None if channel is None else _numbers("channel", channel, 1, int)[0],
             level=get(props, "level"), memory=get(props, "memory"))   # Zarr (info --level)
+        volume = _read_shared(path, options)
     else:
         volume = Volume(np.array(data), spacing=1.0 if spacing is None else spacing,
                         origin=origin, nan=nan)
     return volume.capped() if _flag("cap", get(props, "cap", False)) else volume
+
+
+# Volumes read by load_volume, while any shape holds them: several iso-surfaces of one
+# file (same reader options, file unchanged) share one Volume, hence one grid store
+# (IsoSurface._build_grid keeps its grid store per Volume)
+_SHARED = weakref.WeakValueDictionary()
+
+
+def _read_shared(path, options: dict) -> Volume:
+    """``read_volume(path, **options)``, or the Volume already read for the same path,
+    options, size and modification time while it is alive."""
+    import os
+    try:
+        st = os.stat(path)
+        key = (os.path.realpath(path), st.st_size, st.st_mtime_ns, repr(sorted(
+            options.items())))
+    except (OSError, TypeError):
+        return read_volume(path, **options)
+    volume = _SHARED.get(key)
+    if volume is None:
+        volume = read_volume(path, **options)
+        _SHARED[key] = volume
+    return volume
 
 
 def _flag(name: str, value) -> bool:
