@@ -91,7 +91,8 @@ def attach(iso, ray, si, active):
     to_world = parameters["to_world"] @ grid_to_object
     to_grid = to_world.inverse()
     data = parameters["data"].array
-    grid = replace(iso._grid, values=data,
+    # The attached samples are float32, whatever type the detached store keeps
+    grid = replace(iso._grid, values=data, dtype="float32",
                    gradients=(vertex_gradients(data, iso.volume.shape_xyz)
                               if iso.normals == "grid" else iso._grid.gradients))
     cell = grid.cell_of(si.prim_index)

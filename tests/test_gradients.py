@@ -98,3 +98,34 @@ def test04_primal_unchanged_by_gradients(mi, dr):
     dr.disable_grad(params["a.iso"])
     params.update()
     assert np.array_equal(plain, attached)
+
+
+def test05_stored_sample_type_does_not_matter(mi, dr, tmp_path):
+    """A uint16 file keeps its samples as uint16 in the grid store (packed two to a
+    word); the attached gradient reads the float32 parameter tensor instead, so it
+    equals the gradient of the same values given as a float32 tensor."""
+    from isomitsuba.integrators import bridge
+    from isomitsuba.study.fields import ball
+    values = np.round((ball(N) + 1) * 100).astype(np.uint16)
+    np.save(tmp_path / "ball8.npy", values)
+    grads = []
+    for data in ({"filename": str(tmp_path / "ball8.npy")},
+                 {"data": mi.TensorXf(values.astype(np.float32))}):
+        s = mi.load_dict({
+            "type": "scene", "integrator": {"type": "isoaov", "aovs": "dd:depth"},
+            "sensor": {"type": "perspective", "fov": 40,
+                       "to_world": mi.ScalarTransform4f().look_at(
+                           origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
+                       "film": {"type": "hdrfilm", "width": 24, "height": 24,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "stratified", "sample_count": 1,
+                                   "jitter": False}},
+            "a": {"type": "isosurface", "iso": 120.0, **data,
+                  "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))}})
+        stored = bridge.isosurfaces(s)[0]._grid.dtype
+        assert stored == ("uint16" if "filename" in data else "float32")
+        params = mi.traverse(s)
+        # The iso-value: a data perturbation would replace the store by float32
+        grads.append(G.forward_gradient(mi, dr, s, params, G.iso_shift(h=1e-2)))
+    assert np.abs(grads[0]).max() > 0
+    assert np.allclose(grads[0], grads[1], rtol=1e-5, atol=1e-7)
