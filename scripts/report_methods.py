@@ -59,7 +59,8 @@ from isomitsuba.study import scenes as sc
 from isomitsuba.traversal import TRAVERSALS
 from isomitsuba.study.fields import ML_ALPHA, ML_FM, ml_gradient, ml_to_world, ml_volume
 from isomitsuba.study.report import (lane_utilisation, machine_info, pareto, print_times,
-                                     render_ms, run_timed_child, table, to_srgb8)
+                                     render_ms, run_timed_child, simd_width, table,
+                                     to_srgb8)
 from isomitsuba.study.scenes import pixel_rays
 
 REPO = Path(__file__).resolve().parent.parent
@@ -315,24 +316,6 @@ def error_maps(ref: Reference, res: int, stride: int, t: np.ndarray, n: np.ndarr
     dis[hr & ~hp], dis[hp & ~hr] = 1, -1
     return (depth.reshape(m, m).astype(np.float32), ang.reshape(m, m).astype(np.float32),
             dis.reshape(m, m))
-
-
-
-
-def simd_width(dr) -> tuple[int, str]:
-    """Dr.Jit's LLVM vector width and where it came from."""
-    try:
-        import ctypes
-        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
-        f = getattr(lib, "_Z21jit_llvm_vector_widthv")   # jit_llvm_vector_width()
-        f.restype = ctypes.c_uint32
-        w = int(f())
-        if w:
-            return w, "jit_llvm_vector_width()"
-    except (OSError, AttributeError):
-        pass
-    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    return (16 if "avx512f" in flags else 8 if "avx2" in flags else 4), "CPU flags"
 
 
 

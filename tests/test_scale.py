@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from isomitsuba.errors import VolumeDataError
+from isomitsuba.study.fields import gyroid_ball
 from isomitsuba.study.rays import parallel_rays
 from isomitsuba.traversal.macrocell import (COARSEN, EXACT_DISTANCE, brick_minmax,
                                             chebyshev_distance, empty_distance)
@@ -113,22 +114,6 @@ def test04_rebuild_distance_is_a_safe_lower_bound():
 
 # ------------------------------------------------------------------ 512^3 --------------
 
-def gyroid_ball(n, dtype=np.uint8):
-    """A gyroid clipped to a ball, n^3 nodes, quantized to 0..200 (uint8), built a
-    slab at a time (no float64 volume)."""
-    out = np.empty((n, n, n), dtype)
-    g = np.linspace(-1, 1, n, dtype=np.float32)
-    y, x = np.meshgrid(g, g, indexing="ij")
-    k = np.float32(12.0)
-    for z0 in range(0, n, 32):
-        z = g[z0:z0 + 32, None, None]
-        f = (np.sin(k * x) * np.cos(k * y) + np.sin(k * y) * np.cos(k * z)
-             + np.sin(k * z) * np.cos(k * x))
-        f = np.where(x * x + y * y + z * z < 0.8, f, -1.6)
-        out[z0:z0 + 32] = np.round((f + 1.6) * 62.5).astype(dtype)
-    return out
-
-
 def jit_kernels(dr):
     return [(k["hash"], bool(k["cache_hit"]))
             for k in dr.kernel_history()
@@ -143,7 +128,7 @@ def test05_no_recompiles_on_iso_change_512(mi, dr):
     from isomitsuba.shape import IsoSurface
     n = 512
     t = time.perf_counter()
-    v = gyroid_ball(n)
+    v = gyroid_ball(n, np.uint8)
     t_field = time.perf_counter() - t
     t = time.perf_counter()
     shape = IsoSurface(v, iso=100.5)
@@ -243,7 +228,7 @@ def test07_shapes_of_one_file_share_one_grid_store(mi, dr, tmp_path):
     file get their own."""
     from isomitsuba.shape import IsoSurface
     path = tmp_path / "ball.npy"
-    np.save(path, gyroid_ball(24))
+    np.save(path, gyroid_ball(24, np.uint8))
     a = IsoSurface({"filename": str(path), "iso": 80.5})
     b = IsoSurface({"filename": str(path), "iso": 120.5, "traversal": "octree"})
     assert a.volume is b.volume and a._grid is b._grid and a._bricks is b._bricks
@@ -259,6 +244,6 @@ def test07_shapes_of_one_file_share_one_grid_store(mi, dr, tmp_path):
     assert c.volume is a.volume and c._grid is not a._grid
     d2 = IsoSurface({"filename": str(path), "iso": 80.5, "spacing": 2})
     assert d2.volume is not a.volume
-    np.save(path, gyroid_ball(24) // 2)                   # a new file: read again
+    np.save(path, gyroid_ball(24, np.uint8) // 2)                   # a new file: read again
     e = IsoSurface({"filename": str(path), "iso": 40.5})
     assert e.volume is not a.volume

@@ -65,3 +65,23 @@ def ml_to_world(n: int) -> np.ndarray:
     (-1, -1, -1), node (n-1, n-1, n-1) at (1, 1, 1)."""
     s = 2.0 / (n - 1)
     return np.array([[s, 0, 0, -1.0], [0, s, 0, -1.0], [0, 0, s, -1.0], [0, 0, 0, 1.0]])
+
+
+def gyroid_ball(n: int, dtype) -> np.ndarray:
+    """A gyroid (period 2 pi / 12) clipped to the ball of radius sqrt(0.8) on n^3 nodes
+    spanning [-1, 1]^3, (Z, Y, X) in ``dtype``: ``(f + 1.6) * 62.5`` in 0 .. 200, so the
+    gyroid's zero level is 100 (rounded to integers for integer types); -1.6 (0) outside
+    the ball. Built a slab of 32 planes at a time (no float64 volume): structured data
+    at any size for the scale tests and benchmark."""
+    out = np.empty((n, n, n), dtype)
+    g = np.linspace(-1, 1, n, dtype=np.float32)
+    y, x = np.meshgrid(g, g, indexing="ij")
+    k = np.float32(12.0)
+    for z0 in range(0, n, 32):
+        z = g[z0:z0 + 32, None, None]
+        f = (np.sin(k * x) * np.cos(k * y) + np.sin(k * y) * np.cos(k * z)
+             + np.sin(k * z) * np.cos(k * x))
+        f = np.where(x * x + y * y + z * z < 0.8, f, -1.6)
+        v = (f + 1.6) * 62.5
+        out[z0:z0 + 32] = v if np.dtype(dtype).kind == "f" else np.round(v)
+    return out

@@ -115,6 +115,24 @@ def machine_info(mi, dr) -> dict:
     }
 
 
+def simd_width(dr) -> tuple[int, str]:
+    """Dr.Jit's LLVM vector width and where it came from."""
+    import os
+    from pathlib import Path
+    try:
+        import ctypes
+        lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+        f = getattr(lib, "_Z21jit_llvm_vector_widthv")   # jit_llvm_vector_width()
+        f.restype = ctypes.c_uint32
+        w = int(f())
+        if w:
+            return w, "jit_llvm_vector_width()"
+    except (OSError, AttributeError):
+        pass
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    return (16 if "avx512f" in flags else 8 if "avx2" in flags else 4), "CPU flags"
+
+
 def render_ms(mi, dr, scene, integrator=None):
     """``(milliseconds, image)`` of one render, evaluated and synchronised."""
     import time
