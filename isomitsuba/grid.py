@@ -59,9 +59,11 @@ def upload(array: np.ndarray):
     return dr.scalar.ArrayXf(flat)
 
 
-# Bytes per sample of the device buffer, per stored sample type. 16-bit integers are
-# packed two per UInt32 word (Dr.Jit 1.5 has no 16-bit integer arrays): sample i in the
-# low half of word i // 2 when i is even, the high half when odd (little-endian hosts)
+# Bytes per sample of the device buffer, per stored sample type. Integer samples are
+# packed into UInt32 words, 4 (8-bit) or 2 (16-bit) per word: Dr.Jit 1.5 has no 16-bit
+# integer arrays, and 32-bit gathers are native instructions where byte gathers are not
+# (uint8 frames took ~1.6x as long as uint16 ones with UInt8 gathers). Sample i sits in
+# bits [b (i % k), b (i % k + 1)) of word i // k, b = 8 or 16 (little-endian hosts)
 SAMPLE_BYTES = {"uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "float16": 2, "float32": 4}
 
 
@@ -74,13 +76,13 @@ def upload_samples(array: np.ndarray):
     if name not in SAMPLE_BYTES or name == "float32" or not dr.is_jit_v(mi.Float):
         return upload(array), "float32"
     flat = np.ascontiguousarray(array).ravel()
-    if name in ("uint16", "int16"):
-        if flat.size % 2:
-            flat = np.concatenate([flat, flat[-1:]])
-        words = flat.astype("<" + flat.dtype.char, copy=False).view("<u4")
-        return dr.copy(mi.UInt32(words)), name
-    cls = {"uint8": "UInt8", "int8": "Int8", "float16": "Float16"}[name]
-    return dr.copy(getattr(mi, cls)(flat)), name
+    if name == "float16":
+        return dr.copy(mi.Float16(flat)), name
+    per_word = 4 // flat.dtype.itemsize
+    if flat.size % per_word:
+        flat = np.concatenate([flat, np.repeat(flat[-1:], per_word - flat.size % per_word)])
+    words = flat.astype("<" + flat.dtype.char, copy=False).view("<u4")
+    return dr.copy(mi.UInt32(words)), name
 
 
 def trilinear(c, u):
@@ -114,14 +116,17 @@ class GridStore:
         (:func:`upload_samples`), widened in registers (exact for every stored type)."""
         if self.dtype == "float32":
             return gather(self.values, index, active)
-        if self.dtype in ("uint16", "int16"):
-            word = gather(self.values, index >> 1, active, mi.UInt32)
-            half = word >> ((index & 1) << 4)
-            if self.dtype == "uint16":
-                return mi.Float(half & 0xFFFF)
-            return mi.Float(dr.reinterpret_array(mi.Int32, half << 16) >> 16)  # sign-extend
-        return mi.Float(gather(self.values, index, active, getattr(mi, {
-            "uint8": "UInt8", "int8": "Int8", "float16": "Float16"}[self.dtype])))
+        if self.dtype == "float16":
+            return mi.Float(gather(self.values, index, active, mi.Float16))
+        # Packed integers: word index // k, then shift the sample to the top bits and
+        # back down (arithmetic shift for the signed types: sign extension)
+        bits = 8 if self.dtype in ("uint8", "int8") else 16
+        log_k = 2 if bits == 8 else 1
+        word = gather(self.values, index >> log_k, active, mi.UInt32)
+        top = word << (32 - bits - ((index & ((1 << log_k) - 1)) * bits))
+        if self.dtype[0] == "u":
+            return mi.Float(top >> (32 - bits))
+        return mi.Float(dr.reinterpret_array(mi.Int32, top) >> (32 - bits))
 
     def node_index(self, idx):
         """Node index of the grid point ``idx`` (a cell's lowest corner), ``mi.UInt32``."""

@@ -133,7 +133,9 @@ def test05_no_recompiles_on_iso_change_512(mi, dr):
     t = time.perf_counter()
     shape = IsoSurface(v, iso=100.5)
     t_build = time.perf_counter() - t
-    assert shape._grid.dtype == "uint8" and dr.width(shape._grid.values) == n ** 3
+    # one byte per sample: 4 samples per UInt32 word
+    assert shape._grid.dtype == "uint8" and dr.width(shape._grid.values) == n ** 3 // 4
+    assert type(shape._grid.values).__name__ in ("UInt", "UInt32")
     o, d = parallel_rays(60, 450, 128, [0.05, 0.03, 1.0], -20.0)
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     flag = dr.flag(dr.JitFlag.KernelHistory)
