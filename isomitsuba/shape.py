@@ -351,6 +351,13 @@ class IsoSurface:
         stand-in, or a null pointer before :meth:`bind`)."""
         return self._shape_ptr
 
+    def unbind(self):
+        """Report hits with no shape: a fresh null ``mi.ShapePtr`` for ``si.shape`` (and
+        for misses). For callers that attach hits to a shape of their own (the
+        distributed bricks: the client's composite); :meth:`bind` undoes it."""
+        self._no_shape = dr.zeros(mi.ShapePtr) if dr.is_jit_v(mi.Float) else None
+        self._shape_ptr = self._no_shape
+
     # --------------------------------------------------------- shape interface
     def bbox(self):
         """World-space bounds (a ``ScalarBoundingBox3f``)."""

@@ -188,7 +188,7 @@ def trace_brick(built, meta, rays, iso, mode):
     # A fresh null shape pointer per pass: the hits report no shape here (the client's
     # composite gives them its own), and a pointer kept across passes of different
     # widths was seen resized to an earlier pass's width (Dr.Jit 1.5)
-    surface._shape_ptr = surface._no_shape = dr.zeros(mi.ShapePtr)
+    surface.unbind()
     ray = mi.Ray3f(mi.Point3f(rays["o"].T), mi.Vector3f(rays["d"].T), mi.Float(rays["maxt"]),
                    0.0, mi.Color0f())
     pi = surface.ray_intersect_preliminary(ray)
