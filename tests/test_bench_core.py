@@ -143,30 +143,29 @@ def test05_a_peer_set_without_the_iso_surface_is_refused():
         bench.measure(None, None, res=4, iso=35.0, runs=1, fresh_runs=0, names=[PRIMARY_SDF])
 
 
+def run_script(name, *args):
+    """``scripts/name args`` in a child process (its CompletedProcess, text)."""
+    return subprocess.run([sys.executable, str(SCRIPTS / name), *args], capture_output=True,
+                          text=True, timeout=120)
+
+
 @pytest.mark.slow
 def test06_bench_core_command_line():
-    script = str(SCRIPTS / "bench_core.py")
-    proc = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True,
-                          timeout=120)
+    proc = run_script("bench_core.py", "--help")
     assert proc.returncode == 0, proc.stderr
     for option in ("--res", "--runs", "--iso", "--out", "--kernel-cache", "--images",
                    "--no-shadows", "--fresh-runs"):
         assert option in proc.stdout
-    proc = subprocess.run([sys.executable, script, "--runs", "3"], capture_output=True,
-                          text=True, timeout=120)
+    proc = run_script("bench_core.py", "--runs", "3")
     assert proc.returncode == 2 and "--runs must be >= 5" in proc.stderr
 
 
 @pytest.mark.slow
 def test07_ab_frame_time_command_line():
-    script = str(SCRIPTS / "ab_frame_time.py")
-    proc = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True,
-                          timeout=120)
+    proc = run_script("ab_frame_time.py", "--help")
     assert proc.returncode == 0, proc.stderr
     assert "--rev" in proc.stdout and "--rounds" in proc.stdout
-    proc = subprocess.run([sys.executable, script, "--rev", "HEAD"], capture_output=True,
-                          text=True, timeout=120)
+    proc = run_script("ab_frame_time.py", "--rev", "HEAD")
     assert proc.returncode == 2 and "give --rev twice" in proc.stderr
-    proc = subprocess.run([sys.executable, script, "--rev", "HEAD", "--rev", "no-such-rev-x"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
+    proc = run_script("ab_frame_time.py", "--rev", "HEAD", "--rev", "no-such-rev-x")
+    assert proc.returncode != 0 and "no-such-rev-x" in proc.stderr

@@ -8,5 +8,7 @@ test imports another by file path.
 - :mod:`.cases`: the robustness study's hard cases and their scoring;
 - :mod:`.fuzz`: the fuzz targets of the volume readers (needs ``hypothesis``);
 - :mod:`.report`: helpers of the benchmark and report scripts (tables, sRGB, SIMD
-  packet statistics).
+  packet statistics, machine info, child-process timing, doc markers);
+- :mod:`.bench`: the core benchmark (``scripts/bench_core.py``) as measure -> results
+  -> report.
 """
