@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from isomitsuba.errors import VolumeDataError
+from isomitsuba.study.fields import gyroid_ball
 from isomitsuba.study.rays import parallel_rays
 from isomitsuba.traversal.macrocell import (COARSEN, EXACT_DISTANCE, brick_minmax,
                                             chebyshev_distance, empty_distance)
@@ -113,22 +114,6 @@ def test04_rebuild_distance_is_a_safe_lower_bound():
 
 # ------------------------------------------------------------------ 512^3 --------------
 
-def gyroid_ball(n, dtype=np.uint8):
-    """A gyroid clipped to a ball, n^3 nodes, quantized to 0..200 (uint8), built a
-    slab at a time (no float64 volume)."""
-    out = np.empty((n, n, n), dtype)
-    g = np.linspace(-1, 1, n, dtype=np.float32)
-    y, x = np.meshgrid(g, g, indexing="ij")
-    k = np.float32(12.0)
-    for z0 in range(0, n, 32):
-        z = g[z0:z0 + 32, None, None]
-        f = (np.sin(k * x) * np.cos(k * y) + np.sin(k * y) * np.cos(k * z)
-             + np.sin(k * z) * np.cos(k * x))
-        f = np.where(x * x + y * y + z * z < 0.8, f, -1.6)
-        out[z0:z0 + 32] = np.round((f + 1.6) * 62.5).astype(dtype)
-    return out
-
-
 def jit_kernels(dr):
     return [(k["hash"], bool(k["cache_hit"]))
             for k in dr.kernel_history()
@@ -143,12 +128,14 @@ def test05_no_recompiles_on_iso_change_512(mi, dr):
     from isomitsuba.shape import IsoSurface
     n = 512
     t = time.perf_counter()
-    v = gyroid_ball(n)
+    v = gyroid_ball(n, np.uint8)
     t_field = time.perf_counter() - t
     t = time.perf_counter()
     shape = IsoSurface(v, iso=100.5)
     t_build = time.perf_counter() - t
-    assert shape._grid.dtype == "uint8" and dr.width(shape._grid.values) == n ** 3
+    # one byte per sample: 4 samples per UInt32 word
+    assert shape._grid.dtype == "uint8" and dr.width(shape._grid.values) == n ** 3 // 4
+    assert type(shape._grid.values).__name__ in ("UInt", "UInt32")
     o, d = parallel_rays(60, 450, 128, [0.05, 0.03, 1.0], -20.0)
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     flag = dr.flag(dr.JitFlag.KernelHistory)
@@ -234,3 +221,31 @@ def test06_peak_rss_of_a_256_load(tmp_path, dtype):
           f"the samples), after {rss['now'] / 2**20:.1f} MiB; bound {bound / 2**20:.1f} MiB")
     assert rss["now"] >= samples          # the samples are resident once, at least
     assert rss["peak"] <= bound
+
+
+def test07_shapes_of_one_file_share_one_grid_store(mi, dr, tmp_path):
+    """Two iso-surfaces of one file (same reader options) read it once and share the
+    Volume, the device buffer and the min-max bricks; each has its own iso-value and
+    traversal state. Another normal estimator, other reader options or a rewritten
+    file get their own."""
+    from isomitsuba.shape import IsoSurface
+    path = tmp_path / "ball.npy"
+    np.save(path, gyroid_ball(24, np.uint8))
+    a = IsoSurface({"filename": str(path), "iso": 80.5})
+    b = IsoSurface({"filename": str(path), "iso": 120.5, "traversal": "octree"})
+    assert a.volume is b.volume and a._grid is b._grid and a._bricks is b._bricks
+    assert (a.iso, b.iso) == (80.5, 120.5)
+    o, d = parallel_rays(2, 21, 16, [0.1, 0.05, 1.0], -3.0)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    ta = np.array(a.ray_intersect_preliminary(ray).t)
+    tb = np.array(b.ray_intersect_preliminary(ray).t)
+    alone = IsoSurface(np.load(path), iso=120.5, traversal="octree")
+    assert np.array_equal(tb, np.array(alone.ray_intersect_preliminary(ray).t))
+    assert not np.array_equal(ta, tb)
+    c = IsoSurface({"filename": str(path), "iso": 80.5, "normals": "grid"})
+    assert c.volume is a.volume and c._grid is not a._grid
+    d2 = IsoSurface({"filename": str(path), "iso": 80.5, "spacing": 2})
+    assert d2.volume is not a.volume
+    np.save(path, gyroid_ball(24, np.uint8) // 2)                   # a new file: read again
+    e = IsoSurface({"filename": str(path), "iso": 40.5})
+    assert e.volume is not a.volume

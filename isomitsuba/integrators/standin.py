@@ -11,8 +11,8 @@ from ``mi.Shape`` (Mitsuba after 3.9.1), this module goes and the shape register
 from __future__ import annotations
 
 import mitsuba as mi
-import numpy as np
 
+from .. import parameters
 from ..shape import IsoSurface
 
 
@@ -41,14 +41,19 @@ class IsoSurfaceStandIn(mi.Mesh):
         super().__init__(name, 3, 1, mesh_props)
         if props.id():
             self.set_id(props.id())         # so mi.traverse names it like the XML id
-        bb = self.isosurface.bbox()
-        params = mi.traverse(self)
-        # Buffer types differ between JIT and scalar variants: reuse the mesh's own
-        params["vertex_positions"] = type(params["vertex_positions"])(np.array(
-            [bb.min, 0.5 * (bb.min + bb.max), bb.max], dtype=np.float32).ravel())
-        params["faces"] = type(params["faces"])(np.array([0, 1, 2], dtype=np.uint32))
-        params.update()
+        parameters.place_mesh(self)
+        # A mesh attribute keeps Mitsuba's loader (optimize=True) from merging stand-ins
+        # that share a BSDF into one plain mesh, which would lose their iso-surfaces
+        self.add_attribute("vertex_isosurface", 1, [0.0, 0.0, 0.0])
         self.isosurface.bind(self)
+
+    def traverse(self, callback):
+        """``mi.traverse``: the BSDF and the iso-surface's ``iso``, ``data``,
+        ``to_world`` (:mod:`isomitsuba.parameters`)."""
+        parameters.traverse(self, callback)
+
+    def parameters_changed(self, keys=[]):
+        parameters.parameters_changed(self, keys)
 
     def __repr__(self):
         return f"IsoSurfaceStandIn[{self.isosurface}]"

@@ -1,9 +1,9 @@
 """The interface of a normal estimator.
 
 An estimator returns the *unnormalised* field gradient at a hit, in grid space (grid
-units, point order X, Y, Z); the shape negates, transforms and normalises it, so that
-normals face the **lower-value side** (for CT/MRI data with dense tissue inside:
-outward, towards the air).
+units, point order X, Y, Z); the shape orients it (out of its ``inside``: towards lower
+values by default, for CT/MRI data with dense tissue inside: outward, towards the air),
+transforms and normalises it.
 """
 
 from __future__ import annotations
