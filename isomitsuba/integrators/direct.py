@@ -34,6 +34,12 @@ irradiance for a directional one.
 
 In XML: ``<integrator type="isodirect"><string name="shading" value="bsdf"/></integrator>``;
 in Python: ``{"type": "isodirect", "shading": "phong", "exponent": 16}``.
+
+Differentiable in ``llvm_ad_*`` variants with respect to iso-surface parameters
+(``mi.traverse``: ``ID.iso``, ``ID.data``, ``ID.to_world``) and the usual Mitsuba ones,
+through Mitsuba's default naive-AD ``render_forward`` / ``render_backward``; iso-surface
+hits are attached by :mod:`isomitsuba.attach`, silhouettes and shadow edges excluded
+(``docs/differentiable.md``).
 """
 
 from __future__ import annotations
@@ -76,9 +82,12 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
 
         # ---------------------- Directly visible emitters ------------------------
         result = mi.Spectrum(0)
-        if not self.hide_emitters:
-            result += si.emitter(scene, active).eval(si, active)
+        emitter = si.emitter(scene, active)
+        if not self.hide_emitters and emitter is not None:   # None: scalar, no emitter
+            result += emitter.eval(si, active)
 
+        if not dr.is_jit_v(mi.Float) and not valid:   # scalar miss: si.bsdf() would crash
+            return result
         bsdf = si.bsdf(ray)
         if self.shading == "phong":
             result += self._phong(scene, sampler, si, bsdf, ray, surfaces, valid)
@@ -91,7 +100,8 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         if not self.shadows:
             return active
         shadow = bridge.spawn_ray_to(si, ds.p, surfaces, offset)
-        return active & ~bridge.ray_test(scene, shadow, surfaces, active)
+        # mi.Bool: in scalar variants `~` of a Python bool is an int (-1 / -2)
+        return mi.Bool(active & ~bridge.ray_test(scene, shadow, surfaces, active))
 
     def _phong(self, scene, sampler, si, bsdf, ray, surfaces, active):
         # ---------------------- Phong local illumination -------------------------
