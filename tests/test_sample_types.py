@@ -4,8 +4,6 @@ grid store's device buffer (1, 1, 2, 2, 2, 4 bytes per sample) and are widened t
 float32 in registers; the values are exact in float32, so hits, normals and images are
 bit-identical to the float32 path."""
 
-import gc
-
 import numpy as np
 import pytest
 
@@ -105,40 +103,68 @@ def test04_brainsmall_image_uint8_equals_float32(mi, brain):
     assert np.array_equal(images[0], images[1])
 
 
-def _rss():
+UPLOAD_SCRIPT = r"""
+import gc, json, sys
+import numpy as np
+import isomitsuba
+isomitsuba.set_variant("llvm_ad_rgb")
+import drjit as dr
+from isomitsuba.grid import upload_samples
+
+def rss():
     with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    return 0
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith("VmRSS:"))
+
+upload_samples(np.ones(64, sys.argv[1]))              # warm up
+n = 1 << 25
+gc.collect()
+before = rss()
+a = np.ones(n, dtype=sys.argv[1])                      # writes every page
+a[::7] = 3
+buffer, name = upload_samples(a)
+dr.eval(buffer)
+dr.sync_thread()
+gc.collect()
+print(json.dumps({"added": rss() - before, "name": name, "type": type(buffer).__name__,
+                  "width": dr.width(buffer)}))
+"""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["uint8", "int16", "float16", "float32"])
-def test05_device_bytes_per_sample(mi, dr, dtype):
+def test05_device_bytes_per_sample(dtype):
     """The device buffer of 2^25 samples (256 x 256 x 512) holds SAMPLE_BYTES bytes per
-    sample: by its type and width, and by resident memory: the samples as read plus
-    their upload add at most 1.1 x that + 8 MiB (a float32 widening would add 4
-    bytes per sample more; on the LLVM backend the buffer maps the array's memory)."""
-    from isomitsuba.grid import upload_samples
+    sample: by its type and width, and by resident memory, in a fresh process (no
+    freed memory to reuse): the samples as read plus their upload add 0.9 .. 1.1 x
+    that + 8 MiB (a float32 widening would add 4 bytes per sample more; on the LLVM
+    backend the buffer maps the array's memory)."""
+    import json
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", UPLOAD_SCRIPT, dtype], capture_output=True,
+                         text=True, timeout=240)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
     n = 1 << 25
-    gc.collect()
-    before = _rss()
-    a = np.ones(n, dtype=dtype)                          # writes every page
-    a[::7] = 3
-    buffer, name = upload_samples(a)
-    dr.eval(buffer)
-    dr.sync_thread()
-    gc.collect()
-    added = _rss() - before
-    item = {"UInt8": 1, "Int8": 1, "Float16": 2, "UInt": 4, "UInt32": 4, "Float": 4,
-            "Float32": 4}[type(buffer).__name__]
-    assert name == dtype
-    assert dr.width(buffer) * item == n * SAMPLE_BYTES[dtype]
-    print(f"{dtype}: {added / n:.3f} bytes per sample resident")
-    assert 0.9 * n * SAMPLE_BYTES[dtype] <= added <= 1.1 * n * SAMPLE_BYTES[dtype] + (8 << 20)
-    # widened in registers: the values read back
-    from isomitsuba.grid import GridStore
-    grid = GridStore(values=buffer, shape_xyz=(n, 1, 1), dtype=name)
-    idx = np.arange(0, n, 4097, dtype=np.uint32)
-    np.testing.assert_array_equal(np.array(grid.value(mi.UInt32(idx), True)),
-                                  a[idx].astype(np.float32))
+    item = {"Float16": 2, "UInt": 4, "UInt32": 4, "Float": 4, "Float32": 4}[r["type"]]
+    assert r["name"] == dtype
+    assert r["width"] * item == n * SAMPLE_BYTES[dtype]
+    print(f"{dtype}: {r['added'] / n:.3f} bytes per sample resident")
+    assert 0.9 * n * SAMPLE_BYTES[dtype] <= r["added"] <= 1.1 * n * SAMPLE_BYTES[dtype] + (8 << 20)
+
+
+def test06_widened_in_registers(mi):
+    """Every stored type reads back exactly, at every position within a packed word,
+    extremes of the type included."""
+    from isomitsuba.grid import GridStore, upload_samples
+    for dtype in TYPES:
+        if dtype == "float16":
+            a = np.array([-65504, 65504, 0, -1.5, 6e-5, 3, 2.5, -7, 1], np.float16)
+        else:
+            info = np.iinfo(dtype)
+            a = np.array([info.min, info.max, 0, -1 if info.min else 1, 7, info.max - 1,
+                          info.min + 1, 3, 5], dtype)
+        buffer, name = upload_samples(a)
+        grid = GridStore(values=buffer, shape_xyz=(len(a), 1, 1), dtype=name)
+        got = np.array(grid.value(mi.UInt32(np.arange(len(a))), True))
+        np.testing.assert_array_equal(got, a.astype(np.float32), err_msg=dtype)
