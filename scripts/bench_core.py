@@ -4,6 +4,7 @@
 One command::
 
     .venv/bin/python scripts/bench_core.py [--res 512] [--runs 7] [--iso 35]
+        [--peer NAME ...] [--fresh-runs 3] [--no-shadows] [--images DIR] [--out FILE]
 
 renders the VolPack BrainSmall head (128 x 128 x 84 nodes, spacing 1) at ``res x res``,
 1 spp, from one camera under one point light, with the same ``isodirect`` Phong
@@ -38,7 +39,9 @@ Conventions
 The measuring, the results (ratios, verdicts against the targets) and the report are
 :mod:`isomitsuba.study.bench` (``measure`` -> ``results`` -> ``report``); this script
 parses the options, sets up the kernel cache, times each peer in a child process of its
-own, prints the report on stdout (progress on stderr) and writes it.
+own, prints the report on stdout (progress and Mitsuba's log on stderr) and writes it.
+``--peer`` (repeated) limits the run to some peers, ``--fresh-runs 0`` leaves out the
+fresh processes: a quick check of the whole chain (``tests/test_bench_core.py``).
 
 By default the main process starts with an empty private Dr.Jit kernel cache (``HOME``
 pointed at a temporary folder before Dr.Jit loads), so that "first render" includes the
@@ -56,7 +59,8 @@ import tempfile
 from pathlib import Path
 
 from isomitsuba.study import bench
-from isomitsuba.study.report import machine_info, print_times, run_timed_child
+from isomitsuba.study.report import (log_to_stderr, machine_info, print_times,
+                                     run_timed_child)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -76,6 +80,10 @@ def parse_args(argv=None):
     p.add_argument("--no-shadows", action="store_true", help="skip the shadows=true rows")
     p.add_argument("--fresh-runs", type=int, default=3,
                    help="fresh-process runs per cache state (default 3; 0: none)")
+    p.add_argument("--peer", action="append", dest="peers", default=None, metavar="NAME",
+                   help="measure only this peer (repeat for several; default all; "
+                        f"{bench.ISO_DEFAULT!r} is always measured): "
+                        + "; ".join(bench.PEERS))
     p.add_argument("--time-peer", default=None, help=argparse.SUPPRESS)  # child mode
     p.add_argument("--shadow-runs", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -83,6 +91,11 @@ def parse_args(argv=None):
         p.error("--runs must be >= 5")
     if args.fresh_runs < 0:
         p.error("--fresh-runs must be >= 0")
+    if args.peers is not None:
+        unknown = [n for n in args.peers if n not in bench.PEERS]
+        if unknown:
+            p.error(f"--peer: unknown {unknown}; the peers are: {'; '.join(bench.PEERS)}")
+        args.peers = [bench.ISO_DEFAULT] + args.peers
     return args
 
 
@@ -136,6 +149,7 @@ def main(argv=None) -> int:
     if args.time_peer is not None:
         return time_peer_child(mi, dr, args)
 
+    log_to_stderr(mi)                           # stdout: the report only
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     info = machine_info(mi, dr)
     info["llvm"] = llvm_before
@@ -149,7 +163,7 @@ def main(argv=None) -> int:
         m = bench.measure(mi, dr, res=args.res, iso=args.iso, runs=args.runs,
                           runner=child_runner(args), shadows=not args.no_shadows,
                           fresh_runs=args.fresh_runs, user_home=user_home, info=info,
-                          command=command,
+                          command=command, names=args.peers,
                           cache_note=cache_note, temp_homes=temp_homes, progress=say)
         r = bench.results(m)
         text = bench.report(m, r)

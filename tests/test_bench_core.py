@@ -154,10 +154,38 @@ def test06_bench_core_command_line():
     proc = run_script("bench_core.py", "--help")
     assert proc.returncode == 0, proc.stderr
     for option in ("--res", "--runs", "--iso", "--out", "--kernel-cache", "--images",
-                   "--no-shadows", "--fresh-runs"):
+                   "--no-shadows", "--fresh-runs", "--peer"):
         assert option in proc.stdout
     proc = run_script("bench_core.py", "--runs", "3")
     assert proc.returncode == 2 and "--runs must be >= 5" in proc.stderr
+
+
+@pytest.mark.slow
+def test06b_bench_core_end_to_end(tmp_path):
+    """The script at 8^2 on three peers: children time the peers, the report goes to stdout
+    and --out alike, progress to stderr; the ratio it states is the quotient of the
+    medians of the raw times it lists."""
+    out = tmp_path / "core.md"
+    proc = subprocess.run([sys.executable, str(SCRIPTS / "bench_core.py"), "--res", "8",
+                           "--runs", "5", "--fresh-runs", "0", "--no-shadows",
+                           "--peer", PRIMARY_SDF, "--peer", PRIMARY_MESH, "--out", str(out)],
+                          capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert proc.stdout == text
+    assert "building scenes ..." in proc.stderr and "building scenes" not in text
+    for s in SECTIONS:
+        assert s in text
+    raw = {}
+    for line in text.split("## Raw timed renders")[1].splitlines():
+        for name in (ISO_DEFAULT, PRIMARY_SDF):
+            if line.startswith("    " + name):
+                raw[name] = [float(x) for x in line[4 + len(name):].split()]
+    assert len(raw[ISO_DEFAULT]) == len(raw[PRIMARY_SDF]) == 6      # 2 rounds of ceil(5/2)
+    a, b = np.median(raw[PRIMARY_SDF]), np.median(raw[ISO_DEFAULT])
+    stated = float(re.search(r"faster than sdfgrid: ([0-9.]+)x", text).group(1))
+    rounding = (a / b) * (0.05 / a + 0.05 / b) + 0.005     # raw times have one decimal
+    assert abs(stated - a / b) <= rounding, (stated, a / b)
 
 
 @pytest.mark.slow

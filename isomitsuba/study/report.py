@@ -115,6 +115,23 @@ def machine_info(mi, dr) -> dict:
     }
 
 
+def log_to_stderr(mi) -> None:
+    """Send Mitsuba's log (warnings of scene loading and the like) to stderr instead of
+    stdout, so that a script's stdout holds its report only; progress bars are dropped."""
+    import sys
+
+    class StderrAppender(mi.Appender):
+        def append(self, level, text):
+            print(text, file=sys.stderr, flush=True)
+
+        def log_progress(self, progress, name, formatted, eta, ptr=None):
+            pass
+
+    logger = mi.logger()
+    logger.clear_appenders()
+    logger.add_appender(StderrAppender())
+
+
 def render_ms(mi, dr, scene, integrator=None):
     """``(milliseconds, image)`` of one render, evaluated and synchronised."""
     import time
