@@ -24,7 +24,7 @@ the first frame of a fresh process.
 Conventions
 -----------
 - Volume tensors are (Z, Y, X); points and node indices (X, Y, Z).
-- Grid space: node (i, j, k) at (i, j, k). World = ``TO_WORLD`` @ grid, the placement of
+- Grid space: node (i, j, k) at (i, j, k). World = ``study.scenes.BRAIN_TO_WORLD`` @ grid, the placement of
   ``scenes/brain.xml`` (centred, 2 units along x and y, z up, the face looking down -y),
   written as the exact signed permutation it is.
 - ``sdfgrid`` is node-centred on the unit cube: its node i sits at i / (N - 1). Mitsuba

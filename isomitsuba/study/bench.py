@@ -302,8 +302,8 @@ def measure_frame_times(peers: dict, runs: int, runner: Callable, *, shadows: bo
     peers, each ``runner(name, n, shadow_runs)`` -> ``{"times": [ms]*n, "shadow_times":
     [ms]*shadow_runs}`` with ``n = ceil(runs / rounds)``. The script's runner is a fresh
     child process per call (in one process, rendering the sdfgrid scenes slowed later
-    renders of the other scenes: the mesh from 11 to 18 ms); interleaving the rounds
-    spreads machine noise over all peers."""
+    renders of the other scenes, so times depended on the order: docs/results-core.md);
+    interleaving the rounds spreads machine noise over all peers."""
     n = -(-runs // rounds)
     timed = [p for p in peers.values() if p.timed]
     for p in timed:
