@@ -5,7 +5,8 @@
     .venv/bin/python scripts/groundtruth_brain.py [--res 512] [--spp 16] [--runs 3] [--iso 35]
 
 Placement, camera and the sdfgrid layout (padded to a 128^3 cube, samples permuted so its
-to_world is axis-aligned) come from ``scripts/bench_core.py``. Geometry (depth, normal,
+to_world is axis-aligned) come from :mod:`isomitsuba.study.scenes` and
+:mod:`isomitsuba.study.peers`, shared with ``scripts/bench_core.py``. Geometry (depth, normal,
 hit mask) is compared on the pixel-centre rays of the head-only scenes via
 ``bridge.ray_intersect``; images and frame times use the full scenes (head + floor).
 Each scene is timed in its own child process: one warm-up render, then ``--runs`` timed
@@ -173,7 +174,7 @@ Command: `{command}`
 Machine: {cpu_model()}, {os.cpu_count()} CPUs, Dr.Jit threads {dr.thread_count()},
 Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}, variant llvm_ad_rgb.
 
-Scene: the bench_core placement and camera (`sc.BRAIN_TO_WORLD`, fov {sc.CAMERA['fov']}, origin
+Scene: the study placement and camera (`isomitsuba.study.scenes`: `BRAIN_TO_WORLD`, fov {sc.CAMERA['fov']}, origin
 {sc.CAMERA['origin']}), iso {args.iso:g}, point light {sc.LIGHT['position']} intensity
 {sc.LIGHT['intensity']}, a diffuse (0.5) `rectangle` floor 8x8 at z = {FLOOR_Z}, both heads
 diffuse {sc.REFLECTANCE}; integrator `isopath` max_depth {MAX_DEPTH} for both; sampler
