@@ -111,9 +111,9 @@ isomitsuba.set_variant("llvm_ad_rgb")
 import drjit as dr
 from isomitsuba.grid import upload_samples
 
-def rss():
+def rss():  # anonymous pages only: file-backed ones may be evicted by other processes
     with open("/proc/self/status") as f:
-        return next(int(l.split()[1]) * 1024 for l in f if l.startswith("VmRSS:"))
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith("RssAnon:"))
 
 upload_samples(np.ones(64, sys.argv[1]))              # warm up
 n = 1 << 25
