@@ -87,6 +87,31 @@ def test03_reverse_into_the_parameters(mi, dr):
     assert float((g_data * SMOOTH).sum()) == pytest.approx(expected["smooth"], rel=1e-3)
 
 
+def test03b_integrator_render_forward_and_backward(mi, dr):
+    """The entry points Mitsuba's ADIntegrators have, called on the project's integrators:
+    ``render_forward`` (the image's derivative along the parameters' gradients) and
+    ``render_backward`` (the image gradient into the parameters) give the same gradients as
+    mi.render + dr.forward / dr.backward."""
+    for name in ("isodirect", "isoaov"):
+        s, params = scene(mi, name, "exact")
+        integrator = s.integrator()
+        forward = G.forward_gradient(mi, dr, s, params, PERTURBATIONS["iso"])
+        weights = np.random.default_rng(3).random(forward.shape)
+        expected = float((forward * weights).sum())
+        assert abs(expected) > 1e-3
+        dr.enable_grad(params["a.iso"])
+        params.update()
+        dr.set_grad(params["a.iso"], 1.0)
+        along = np.array(integrator.render_forward(s, params=params, seed=0, spp=1))
+        assert np.allclose(along, forward, rtol=1e-3, atol=1e-5 * np.abs(forward).max())
+        integrator.render_backward(s, params=params, seed=0, spp=1,
+                                   grad_in=mi.TensorXf(weights.astype(np.float32)))
+        back = float(np.array(dr.grad(params["a.iso"])).ravel()[0])
+        dr.disable_grad(params["a.iso"])
+        params.update()
+        assert back == pytest.approx(expected, rel=1e-3), name
+
+
 def test04_primal_unchanged_by_gradients(mi, dr):
     """Attached quantities enter as x - detach(x): the image with gradients enabled is
     the image without, bit for bit."""
