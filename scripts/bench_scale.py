@@ -150,11 +150,9 @@ print("TIMES " + json.dumps({"load_s": load, "first_s": first, "frame_s": med,
 
 def machine(dr) -> dict:
     """CPU model, ISA and SIMD width of this machine and Dr.Jit's LLVM backend."""
-    from isomitsuba.study.report import cpu_model, simd_width
-    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "other"
+    from isomitsuba.study.report import cpu_isa, cpu_model, simd_width
     width, source = simd_width(dr)
-    return {"cpu": cpu_model(), "isa": isa, "simd_width": width, "simd_source": source,
+    return {"cpu": cpu_model(), "isa": cpu_isa(), "simd_width": width, "simd_source": source,
             "threads": dr.thread_count(), "load": os.getloadavg()}
 
 

@@ -90,6 +90,17 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def cpu_isa() -> str:
+    """The widest x86 SIMD extension the CPU has: ``AVX-512``, ``AVX2`` or ``other``
+    (``/proc/cpuinfo``'s flags). Speed ratios against Embree-based peers depend on it."""
+    from pathlib import Path
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        flags = ""
+    return "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "other"
+
+
 def machine_info(mi, dr) -> dict:
     """Date, host, CPUs, versions and the libLLVM of a measurement, for the reports."""
     import datetime
@@ -107,6 +118,8 @@ def machine_info(mi, dr) -> dict:
         "host": platform.node(),
         "nproc": nproc,
         "cpu": cpu_model(),
+        "isa": cpu_isa(),
+        "simd_width": "{} lanes ({})".format(*simd_width(dr)),
         "python": platform.python_version(),
         "mitsuba": mi.__version__,
         "drjit": dr.__version__,
