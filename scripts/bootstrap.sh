@@ -2,8 +2,9 @@
 # Set up everything isomitsuba needs, idempotently; a no-op run takes well under a second.
 #
 #   1. system packages (apt): libllvm19 (Dr.Jit 1.5's LLVM backend needs libLLVM >= 17),
-#      libvolpack1-dev (ships the BrainSmall CT data set), and chromium + chromium-driver
-#      (the headless browser of the viewer's tests);
+#      libvolpack1-dev (ships the BrainSmall CT data set), chromium + chromium-driver
+#      (the headless browser of the viewer's tests), and mricron-data (real NIfTI files:
+#      the MNI ch2 template and the AAL atlas, read by the tests of suggested iso-values);
 #   2. .venv/ with the project installed editable, with its dev and viewer extras;
 #   3. data/brainsmall.den, copied from libvolpack1-dev's examples (or its .deb);
 #   4. a report of the libLLVM Dr.Jit will load (isomitsuba/preflight.py).
@@ -18,7 +19,7 @@ cd "$ROOT"
 PYTHON="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.isomitsuba-bootstrap"
-APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver)
+APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver mricron-data)
 DEN_NAME="brainsmall.den"
 DEN_DOC_DIR="/usr/share/doc/libvolpack1-dev/examples"
 DEN_DEST="$ROOT/data/$DEN_NAME"
