@@ -37,6 +37,9 @@ def _register(variant):
         return
     if variant.startswith("llvm_"):
         check_llvm()
+        # Opt-in: ISOMITSUBA_LLVM_ISA=avx2 compiles Dr.Jit's kernels for AVX2 (isa.py)
+        from .isa import apply_env
+        apply_env()
     for name in _VARIANT_MODULES:
         if name in sys.modules:
             importlib.reload(sys.modules[name])
