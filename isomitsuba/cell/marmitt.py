@@ -106,7 +106,9 @@ def _newton(k, x, lo, hi, rising, iterations):
     their last lane converges."""
     n = dr.zeros(dr.uint32_array_t(type(x)), dr.width(x)) if dr.is_jit_v(x) else 0
     going = x == x                        # every lane (x is finite: clipped above)
-    while dr.hint(going, max_iterations=iterations, label="marmitt_refine"):
+    # Read-only inputs are not loop state (see traversal/dda.py: no second trace)
+    while dr.hint(going, max_iterations=iterations, label="marmitt_refine",
+                  exclude=[k, rising, iterations]):
         fx = eval_cubic(k, x)
         below = (fx <= 0) == rising         # the root lies above x
         lo = dr.select(below, x, lo)

@@ -110,7 +110,12 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
     exhausted = mi.Bool(False)            # ended by the step budget
     active = mi.Bool(active)
 
-    while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda"):
+    # Loop state: what the body writes. What it only reads is excluded, else
+    # @dr.syntax makes it state too and Dr.Jit (OptimizeLoops) traces the body a second
+    # time to drop it again, every frame (20 of 32 variables; ~1 ms of a 512^2 frame)
+    while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda",
+                  exclude=[grid, skip, o, d, s_end, iso, bracket, budget, cells, n_cells,
+                           pos, inv_d]):
         # ---- Which box to look at: the cell, or the empty cube of bricks around it
         occupied, box_lo, box_size = skip.box(idx, iso, active)
 
@@ -124,7 +129,7 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         # which no lane tests a cell (all leap), which is most packets in empty space
         test = active & occupied
         hit, b_lo, b_hi, f1 = mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
-        if test:
+        if dr.hint(test, exclude=[grid, o, d, iso, bracket, carried, f_in]):
             c = grid.corners(idx, iso, test)
             k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
             s1 = dr.maximum(s_next - s, 0)
