@@ -85,7 +85,10 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
         valid_ray = mi.Bool(False)
         active = mi.Bool(active)
 
-        while dr.hint(active, max_iterations=-1, label="isopath"):
+        # The read-only configuration is not loop state: otherwise Dr.Jit traces the
+        # whole body (two iso-surface traversals) twice per frame to drop it again
+        while dr.hint(active, max_iterations=-1, label="isopath",
+                      exclude=[max_depth, rr_depth, show_first]):
             si = bridge.ray_intersect(scene, ray, surfaces, active)
 
             # ---------------------- Direct emission ----------------------
