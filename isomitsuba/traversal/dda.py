@@ -108,6 +108,8 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
     f_in = mi.Float(0)                    # field at the entry of `idx`, from the previous cell
     carried = mi.Bool(False)              # f_in is valid (the previous box was a tested cell)
     exhausted = mi.Bool(False)            # ended by the step budget
+    cell = mi.Vector3i(0)                 # the cell of the bracket (where found)
+    s_cell = mi.Float(0)                  # ray parameter where the ray enters `cell`
     active = mi.Bool(active)
 
     # Loop state: what the body writes. What it only reads is excluded, else
@@ -155,8 +157,13 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         nxt = mi.Vector3i(dr.select(exit_x, beyond.x, stay.x),
                           dr.select(exit_y, beyond.y, stay.y),
                           dr.select(exit_z, beyond.z, stay.z))
-        idx = dr.select(hit, idx, nxt)
-        s = dr.select(hit, s, s_next)
+        # The walk goes on to `nxt` whatever the cell test says, and the bracketed cell
+        # is kept apart: the next iteration's address arithmetic and gathers do not wait
+        # for the test (one SIMD packet at a time per thread: the loop's dependency
+        # chain is its speed limit), and a lane with a hit leaves the loop anyway
+        cell = dr.select(hit, idx, cell)
+        s_cell = dr.select(hit, s, s_cell)
+        idx, s = nxt, s_next
         f_in, carried = f1, occupied
         steps += 1
         active &= (hit == False) & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))  # noqa: E712
@@ -164,7 +171,9 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         exhausted = active & (steps >= budget)
         active &= steps < budget
 
-    return Hit(found, idx, s, lo, hi, steps, exhausted)
+    # Lanes without a hit report where they stopped
+    return Hit(found, dr.select(found, cell, idx), dr.select(found, s_cell, s), lo, hi,
+               steps, exhausted)
 
 
 class CellTraversal(Traversal):
