@@ -1,0 +1,97 @@
+"""The opt-in that re-targets Dr.Jit's kernels (``ISOMITSUBA_LLVM_ISA``, :mod:`isomitsuba.isa`).
+
+Each case runs in a fresh process (the target is process-wide): the environment
+variable re-targets the kernels to AVX2 / 8 lanes, the getters report it, a kernel's IR
+says ``<8 x float>`` and ``"target-cpu"="znver3"``, its hash (the kernel-cache key)
+differs from the native kernel's, and an iso-surface renders the same image as on the
+native target. A bad name is refused with the names allowed.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from isomitsuba.errors import ParameterError
+
+pytestmark = pytest.mark.slow
+
+AVX2 = "avx2" in open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else False
+
+CHILD = textwrap.dedent(r"""
+    import json, re, sys
+    import numpy as np
+    import isomitsuba
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import drjit as dr, mitsuba as mi
+    from isomitsuba import isa
+    from isomitsuba.study import fields
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    x = dr.arange(mi.Float, 1000) * 0.5 + 1.25     # a kernel of its own
+    dr.eval(x)
+    k = [h for h in dr.kernel_history() if h["type"] == dr.KernelType.JIT][-1]
+    ir = k["ir"].getvalue() if k.get("ir") is not None else ""
+    vol = fields.ml_volume(17)
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "isodirect", "shadows": False},
+        "sensor": {"type": "perspective", "fov": 40, "to_world": mi.ScalarTransform4f().look_at(
+            origin=[40, -30, 30], target=[8, 8, 8], up=[0, 0, 1]),
+            "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 1}},
+        "light": {"type": "point", "position": [30, -30, 40], "intensity": {"type": "rgb", "value": 4000.0}},
+        "shape": {"type": "isosurface", "data": mi.TensorXf(vol), "iso": 0.5}})
+    img = np.array(mi.render(scene))
+    print("RESULT " + json.dumps({"target": isa.llvm_target(), "current": isa.current(),
+        "describe": isa.describe(), "hash": k["hash"], "widths": sorted(set(re.findall(r"<(\d+) x float>", ir))),
+        "cpu_attr": re.findall(r'"target-cpu"="([^"]*)"', ir)[:1], "img": img.ravel().tolist()}))
+""")
+
+
+def run_child(tmp_path, isa=None):
+    env = dict(os.environ, HOME=str(tmp_path))       # an empty kernel cache: IR is kept
+    env.pop("ISOMITSUBA_LLVM_ISA", None)
+    if isa:
+        env["ISOMITSUBA_LLVM_ISA"] = isa
+    proc = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True,
+                          env=env, timeout=600)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    raise AssertionError(f"child failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
+
+
+@pytest.mark.skipif(not AVX2, reason="the CPU has no AVX2")
+def test01_avx2_opt_in_retargets_kernels(tmp_path):
+    native = run_child(tmp_path / "native")
+    avx2 = run_child(tmp_path / "avx2", "avx2")
+    assert native["current"] == "native"
+    assert avx2["current"] == "avx2"
+    assert avx2["target"]["width"] == 8
+    assert avx2["target"]["cpu"] == "znver3"
+    assert "+avx2" in avx2["target"]["features"].split(",")
+    assert "-avx512f" in avx2["target"]["features"].split(",")
+    assert avx2["describe"].startswith("AVX2, 8 lanes")
+    # The kernel itself: 8-wide vectors, the target CPU in its attributes
+    assert avx2["widths"] == ["8"]
+    assert avx2["cpu_attr"] == ["znver3"]
+    assert native["widths"] == [str(native["target"]["width"])]
+    # Another target, another kernel hash: the caches cannot mix them
+    if native["target"]["width"] != 8 or native["target"]["cpu"] != "znver3":
+        assert avx2["hash"] != native["hash"]
+    # The same image on both targets up to float32 rounding: the ISAs differ in their
+    # reciprocal / power approximations (vrcp14ps vs vrcpps + Newton), not in the hits
+    a, b = np.array(avx2["img"]), np.array(native["img"])
+    assert b.max() > 0 and np.count_nonzero(b) > 100
+    assert np.array_equal(a > 0, b > 0)                    # the same pixels hit
+    assert np.allclose(a, b, rtol=1e-4, atol=1e-7)        # measured: 2.6e-5 at most
+
+
+def test02_bad_name_refused(variant):
+    from isomitsuba import isa
+    with pytest.raises(ParameterError, match='Invalid llvm ISA "avx3".*native, avx2'):
+        isa.set_llvm_isa("avx3")
+    assert isa.current() == "native"
