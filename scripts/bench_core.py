@@ -84,6 +84,9 @@ def parse_args(argv=None):
                    help="measure only this peer (repeat for several; default all; "
                         f"{bench.ISO_DEFAULT!r} is always measured): "
                         + "; ".join(bench.PEERS))
+    p.add_argument("--isa", choices=("native", "avx2"), default=None,
+                   help="compile Dr.Jit's kernels for this ISA (ISOMITSUBA_LLVM_ISA, "
+                        "inherited by the children; Embree keeps its own; default: as set)")
     p.add_argument("--time-peer", default=None, help=argparse.SUPPRESS)  # child mode
     p.add_argument("--shadow-runs", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -139,6 +142,8 @@ def main(argv=None) -> int:
         private_cache = tempfile.mkdtemp(prefix="bench_core_drjit_")
         os.environ["HOME"] = private_cache      # read by Dr.Jit when it loads (~/.drjit)
 
+    if args.isa:
+        os.environ["ISOMITSUBA_LLVM_ISA"] = args.isa    # before Dr.Jit's backend starts
     import isomitsuba
     from isomitsuba.preflight import find_llvm
     llvm_before = find_llvm().describe()        # how Dr.Jit will find it, before loading

@@ -26,7 +26,7 @@ import numpy as np
 from isomitsuba.study import scenes as sc
 from isomitsuba.study.groundtruth import compare_hits, error_maps_figure, first_hits, side_by_side
 from isomitsuba.study.peers import sdf_samples
-from isomitsuba.study.report import (cpu_model, print_times, render_ms, replace_section,
+from isomitsuba.study.report import (cpu_isa, cpu_model, print_times, render_ms, replace_section,
                                      run_timed_child, table)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -46,6 +46,9 @@ def parse_args(argv=None):
     p.add_argument("--rounds", type=int, default=2, help="rounds of children (iso, sdf), interleaved")
     p.add_argument("--iso", type=float, default=35.0)
     p.add_argument("--geo-res", type=int, default=512, help="pixel grid of the geometry maps")
+    p.add_argument("--isa", choices=("native", "avx2"), default=None,
+                   help="compile Dr.Jit's kernels for this ISA (ISOMITSUBA_LLVM_ISA, "
+                        "inherited by the children; Embree keeps its own)")
     p.add_argument("--time-child", choices=("iso", "sdf"), default=None)
     return p.parse_args(argv)
 
@@ -96,6 +99,8 @@ def time_in_child(kind, args):
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.isa:
+        os.environ["ISOMITSUBA_LLVM_ISA"] = args.isa    # the children inherit it
     if args.time_child:
         return child(args)
     command = " ".join([".venv/bin/python scripts/groundtruth_brain.py"]
@@ -167,12 +172,16 @@ def main(argv=None):
                     ["sdfgrid analytic (128^3, permuted)", f"{t_sdf['build_s']:.2f}", f"{t_sdf['first_ms']:.0f}",
                      " / ".join(", ".join(f"{t:.0f}" for t in r["times"]) for r in res_t["sdf"]),
                      ", ".join(f"{t:.0f}" for t in t_sdf["round_medians"]), f"{ms_:.0f}"]])
-    text = f"""## BrainSmall: `isosurface` vs native `sdfgrid`, path traced
+    from isomitsuba.isa import describe
+    kernels = describe()
+    title = "" if (args.isa or "native") == "native" else f" (`--isa {args.isa}`)"
+    text = f"""## BrainSmall: `isosurface` vs native `sdfgrid`, path traced{title}
 
 Command: `{command}`
 
 Machine: {cpu_model()}, {os.cpu_count()} CPUs, Dr.Jit threads {dr.thread_count()},
-Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}, variant llvm_ad_rgb.
+Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}, variant llvm_ad_rgb; Dr.Jit kernels
+compiled for {kernels}; Embree (sdfgrid's BVH) keeps its own ISA choice ({cpu_isa()}).
 
 Scene: the study placement and camera (`isomitsuba.study.scenes`: `BRAIN_TO_WORLD`, fov {sc.CAMERA['fov']}, origin
 {sc.CAMERA['origin']}), iso {args.iso:g}, point light {sc.LIGHT['position']} intensity
@@ -212,7 +221,8 @@ Ratio sdfgrid / isosurface (pooled medians): {ratio:.2f}x; per round:
 {line}
 ```
 """
-    replace_section(DOC, "brain", text, title="Ground truth comparisons")
+    section = "brain" if (args.isa or "native") == "native" else f"brain-{args.isa}"
+    replace_section(DOC, section, text, title="Ground truth comparisons")
     print(text)
     return 0
 

@@ -120,12 +120,23 @@ def machine_info(mi, dr) -> dict:
         "cpu": cpu_model(),
         "isa": cpu_isa(),
         "simd_width": "{} lanes ({})".format(*simd_width(dr)),
+        "drjit_kernels": _kernel_target(),
+        "embree": f"its own ISA choice from the CPU ({cpu_isa()}), whatever Dr.Jit's target",
         "python": platform.python_version(),
         "mitsuba": mi.__version__,
         "drjit": dr.__version__,
         "drjit_threads": dr.thread_count(),
         "llvm": find_llvm().describe(),
     }
+
+
+def _kernel_target() -> str:
+    """What Dr.Jit compiles kernels for (:func:`isomitsuba.isa.describe`)."""
+    try:
+        from ..isa import describe
+        return describe()
+    except Exception as exc:          # no LLVM backend: say so, do not fail a report
+        return f"unknown ({type(exc).__name__})"
 
 
 def log_to_stderr(mi) -> None:
