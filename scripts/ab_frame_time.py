@@ -1,6 +1,6 @@
 """Frame time of two git revisions, interleaved: did a change make rendering slower?
 
-    .venv/bin/python scripts/ab_frame_time.py --rev A --rev B [--rounds 6]
+    .venv/bin/python scripts/ab_frame_time.py --rev A --rev B [--rounds 6] [--isa avx2]
 
 Each revision is exported (``git archive``) and rendered in fresh child processes:
 BrainSmall at iso 35, 512^2, 1 spp, ``isodirect`` Phong without shadows, the camera and
@@ -23,6 +23,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from isomitsuba.isa import ISAS
 from isomitsuba.study.report import export_revision
 
 REPO = Path(__file__).resolve().parent.parent
@@ -35,6 +36,13 @@ isomitsuba.set_variant("llvm_ad_rgb")
 import drjit as dr
 import mitsuba as mi
 from isomitsuba.data import brainsmall_path
+if sys.argv[2] != "native":     # the target set here, not by the revision's code
+    import ctypes, os
+    lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+    dr.has_backend(dr.JitBackend.LLVM)
+    f = lib._Z19jit_llvm_set_targetPKcS0_j
+    f.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
+    f(*[x.encode() if isinstance(x, str) else x for x in json.loads(sys.argv[3])])
 S = 0.015748
 M = np.array([[0, 0, -S, 41.5 * S], [S, 0, 0, -63.5 * S], [0, -S, 0, 63.5 * S],
               [0, 0, 0, 1.0]], np.float32)
@@ -69,6 +77,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rev", action="append", required=True, help="a git revision (twice)")
     ap.add_argument("--rounds", type=int, default=6, help="rounds (default 6)")
+    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
+                    help="Dr.Jit's kernel target in both revisions' children, set by this "
+                         "script (isomitsuba.isa.ISAS), not by the revision (default native)")
     args = ap.parse_args(argv)
     if len(args.rev) != 2:
         ap.error("give --rev twice: the two revisions to compare")
@@ -78,13 +89,15 @@ def main(argv=None) -> int:
             trees[rev] = Path(tmp) / f"rev{i}"
             trees[rev].mkdir()
             export_revision(REPO, rev, trees[rev])
+        target = json.dumps(list(ISAS[args.isa])) if args.isa != "native" else "[]"
         out = {(rev, tr): {"wall": [], "cpu": []} for rev in args.rev
                for tr in ("macrocell", "dda")}
         for rnd in range(args.rounds):
             order = args.rev if rnd % 2 == 0 else args.rev[::-1]
             for tr in ("macrocell", "dda"):
                 for rev in order:
-                    p = subprocess.run([sys.executable, "-c", CHILD, tr], capture_output=True,
+                    p = subprocess.run([sys.executable, "-c", CHILD, tr, args.isa, target],
+                                       capture_output=True,
                                        text=True, cwd=trees[rev],
                                        env=dict(os.environ, PYTHONPATH=str(trees[rev])))
                     if p.returncode:
@@ -93,7 +106,7 @@ def main(argv=None) -> int:
                     out[rev, tr]["wall"] += r["wall"]
                     out[rev, tr]["cpu"].append(r["cpu"])
     print("load average at the end: %.2f %.2f %.2f" % os.getloadavg(),
-          f"on {os.cpu_count()} CPUs")
+          f"on {os.cpu_count()} CPUs; Dr.Jit kernels: {args.isa}")
     for (rev, tr), v in out.items():
         print(f"{tr:9s} {rev:12s} wall ms: min {min(v['wall']):7.1f} median "
               f"{statistics.median(v['wall']):7.1f} | CPU ms per frame: median "
