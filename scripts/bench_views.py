@@ -98,6 +98,7 @@ def main(argv=None) -> int:
 
     vs = views.orbit(args.views)
     times = {i: {p: [[] for _ in vs] for p in args.peer} for i in args.isa}
+    cpu = {i: {p: [[] for _ in vs] for p in args.peer} for i in args.isa}
     extra = {i: {} for i in args.isa}      # per ISA: target, iso rows (steps), kernel ms
     loads = []
     for rnd in range(args.rounds):
@@ -112,6 +113,7 @@ def main(argv=None) -> int:
                 got = run_timed_child(cmd, f"{peer} ({isa_name})", env=env)
                 for v, row in enumerate(got["rows"]):
                     times[isa_name][peer][v] += row["times"]
+                    cpu[isa_name][peer][v] += row["cpu"]
                 extra[isa_name].setdefault("describe", got["describe"])
                 extra[isa_name].setdefault("kernel", {}).setdefault(peer, []).append(
                     [row["kernel_ms"] for row in got["rows"]])
@@ -121,7 +123,8 @@ def main(argv=None) -> int:
                     f"{np.median([np.median(r['times']) for r in got['rows']]):.1f} ms")
 
     r = views.results(times, vs)
-    text = report(args, vs, r, extra, loads, table)
+    r_cpu = views.results(cpu, vs)
+    text = report(args, vs, r, r_cpu, extra, loads, table)
     sys.stdout.write(text)
     replace_section(args.out, "bench_views", text,
                     title="Frame time over views: isosurface vs sdfgrid vs mesh")
@@ -129,7 +132,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def report(args, vs, r, extra, loads, table) -> str:
+def report(args, vs, r, r_cpu, extra, loads, table) -> str:
     import numpy as np
 
     from isomitsuba.study.report import cpu_isa, cpu_model, simd_width
@@ -183,13 +186,29 @@ def report(args, vs, r, extra, loads, table) -> str:
                              f"{p} {np.median(np.median(np.array(k), axis=0)):.1f}"
                              for p, k in kern.items()))
             lines.append("")
-        for key, label, cmp in (("sdf_speedup", "sdfgrid / isosurface", ">= "),
-                                ("mesh_ratio", "isosurface / mesh", "<= ")):
-            if key in res:
-                x = res[key]
-                lines.append(f"- {'PASS' if x['ok'] else 'FAIL'}  {label} {cmp}"
-                             f"{views_target(key)} on every view: median {x['median']:.2f}, "
-                             f"worst {x['worst']:.2f} ({vs[x['worst_view']]['name']})")
+        # ---- The same from the process CPU time per frame (less sensitive to load)
+        rc = r_cpu[isa_name]
+        cmed = rc["median_ms"]
+        header = ["view"] + [f"{p} CPU ms" for p in args.peer]
+        header += [h for k, h in (("sdf_speedup", "sdfgrid / iso (CPU)"),
+                                  ("mesh_ratio", "iso / mesh (CPU)")) if k in rc]
+        rows = []
+        for v, view in enumerate(vs):
+            row = [view["name"]] + [f"{cmed[p][v]:.1f}" for p in args.peer]
+            row += [f"{rc[k]['per_view'][v]:.2f}" for k in ("sdf_speedup", "mesh_ratio")
+                    if k in rc]
+            rows.append(row)
+        lines += ["Process CPU time per frame (user + system, both Dr.Jit threads; "
+                  "medians as above):", "", table(header, rows), ""]
+        for what, rr in (("wall clock", res), ("CPU time", rc)):
+            for key, label, cmp in (("sdf_speedup", "sdfgrid / isosurface", ">= "),
+                                    ("mesh_ratio", "isosurface / mesh", "<= ")):
+                if key in rr:
+                    x = rr[key]
+                    lines.append(f"- {'PASS' if x['ok'] else 'FAIL'}  ({what}) {label} {cmp}"
+                                 f"{views_target(key)} on every view: median "
+                                 f"{x['median']:.2f}, worst {x['worst']:.2f} "
+                                 f"({vs[x['worst_view']]['name']})")
         lines.append("")
     return "\n".join(lines) + "\n"
 

@@ -69,13 +69,15 @@ def time_views(mi, dr, scene, views, runs: int, warmup: int, steps_of=None) -> l
         params.update()
         for _ in range(warmup):
             render_ms(mi, dr, scene)
-        times, kernel = [], []
+        times, kernel, cpu = [], [], []
         for _ in range(runs):
             dr.kernel_history()
+            c0 = cpu_ms()
             ms, _ = render_ms(mi, dr, scene)
+            cpu.append(cpu_ms() - c0)
             times.append(ms)
             kernel.append(jit_summary(dr, dr.kernel_history())["execution_ms"])
-        row = {"times": times, "kernel_ms": float(np.median(kernel))}
+        row = {"times": times, "cpu": cpu, "kernel_ms": float(np.median(kernel))}
         if steps_of is not None:
             rays = pixel_rays(mi, dr, scene.sensors()[0], scene.sensors()[0].film().size()[0])
             steps = np.array(steps_of(rays), dtype=np.float64)
@@ -88,6 +90,14 @@ def time_views(mi, dr, scene, views, runs: int, warmup: int, steps_of=None) -> l
                        lane_util=lane_utilisation(steps, width))
         out.append(row)
     return out
+
+
+def cpu_ms() -> float:
+    """CPU time of this process so far (user + system, all threads), ms: on a machine
+    shared with other jobs it carries their load far less than the wall clock."""
+    import resource
+    u = resource.getrusage(resource.RUSAGE_SELF)
+    return (u.ru_utime + u.ru_stime) * 1e3
 
 
 def results(times: dict, views: list) -> dict:
