@@ -123,3 +123,38 @@ def test05_rays_start_in_the_empty_part_of_the_grid(mi):
     steps = np.array(IsoSurface({"data": field, "iso": 0.0, "traversal": "dda"})
                      .traversal_steps(ray))
     assert steps[~np.isfinite(ref)].mean() < 20
+
+
+def test06_march_step_is_a_kernel_input(mi, dr):
+    """The march step is an opaque input: a second shape with another step launches
+    only the kernels the first one compiled (no new kernel hash), and its hits differ."""
+    from isomitsuba.shape import IsoSurface
+    from isomitsuba.study.fields import ball
+    from isomitsuba.traversal import make_traversal
+    rng = np.random.default_rng(6)
+    u = rng.normal(size=(512, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = (16 + 60 * u).astype(np.float32)                 # ball of 33^3 nodes, centre 16
+    d = (16 + rng.uniform(-8, 8, (512, 3)) - o).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    values = ball(33, 0.6)
+
+    def hashes_and_t(step):
+        shape = IsoSurface(values, iso=0.0, method="linear",
+                           traversal=make_traversal("march", step=step))
+        dr.kernel_history()
+        t = np.array(shape.ray_intersect_preliminary(ray).t)
+        return {k["hash"] for k in dr.kernel_history()
+                if k["type"] == dr.KernelType.JIT}, t
+
+    flag = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        hashes_and_t(0.5)                        # a first launch compiles lazily
+        first, t1 = hashes_and_t(0.5)
+        later, t2 = hashes_and_t(0.37)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, flag)
+    assert first and later <= first, later - first
+    assert np.isfinite(t1).sum() > 200
+    assert not np.array_equal(t1, t2)

@@ -98,7 +98,9 @@ class March(Traversal):
         return step_budget(shape_xyz, self.step)
 
     def find(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
-        step = mi.Float(self.step)                       # d is a unit vector: cells
+        # d is a unit vector: cells. Opaque, so that each step value does not compile
+        # its own kernel (a literal would be baked into the IR)
+        step = dr.opaque(mi.Float, self.step)
         found, lo, hi, f_lo, f_hi, steps, exhausted = first_segment(
             grid, o, d, s_end, iso, step, active, budget)
         s = method.place_on_segment(lambda x: grid.sample(dr.fma(d, x, o), found) - iso,
