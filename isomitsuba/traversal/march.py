@@ -54,7 +54,9 @@ def first_segment(grid, o, d, s_end, iso, step, active, budget):
     exhausted = mi.Bool(False)               # ended by the step budget
     active = mi.Bool(active)
 
-    while dr.hint(active, label="isosurface_march"):
+    # Read-only inputs are not loop state (see dda.first_cell: no second trace)
+    while dr.hint(active, label="isosurface_march",
+                  exclude=[grid, o, d, s_end, iso, step, budget]):
         # From the step count, not s + step: accumulating would stall once s is so
         # large that s + step rounds back to s (grids of ~2^24 steps)
         s_next = dr.minimum(mi.Float(steps + 1) * step, s_end)
