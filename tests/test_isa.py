@@ -45,7 +45,21 @@ CHILD = textwrap.dedent(r"""
         "light": {"type": "point", "position": [30, -30, 40], "intensity": {"type": "rgb", "value": 4000.0}},
         "shape": {"type": "isosurface", "data": mi.TensorXf(vol), "iso": 0.5}})
     img = np.array(mi.render(scene))
-    print("RESULT " + json.dumps({"target": isa.llvm_target(), "current": isa.current(),
+    # BrainSmall camera hits (the core benchmark's scene at 48^2), for the reference
+    from isomitsuba.study import bench
+    from isomitsuba.study.scenes import pixel_rays
+    from isomitsuba.integrators import bridge
+    b = bench.Bench(mi, dr, 48, 35.0, lambda line: None)
+    bench.build_peers(b, [bench.ISO_DEFAULT], [])
+    brain = b.scenes[bench.ISO_DEFAULT]
+    surf = bridge.isosurfaces(brain)[0]
+    rays = pixel_rays(mi, dr, brain.sensors()[0], 48)
+    t = np.array(surf.ray_intersect_preliminary(rays).t, dtype=np.float64)
+    hits = {"t": [float(v) if np.isfinite(v) else None for v in t],
+            "o": np.array(rays.o, dtype=np.float64).T.tolist(),
+            "d": np.array(rays.d, dtype=np.float64).T.tolist(),
+            "to_grid": np.array(surf._grid_to_world_s.inverse().matrix).tolist()}
+    print("RESULT " + json.dumps({"hits": hits, "target": isa.llvm_target(), "current": isa.current(),
         "describe": isa.describe(), "hash": k["hash"], "widths": sorted(set(re.findall(r"<(\d+) x float>", ir))),
         "cpu_attr": re.findall(r'"target-cpu"="([^"]*)"', ir)[:1], "img": img.ravel().tolist()}))
 """)
@@ -90,7 +104,28 @@ def test01_avx2_opt_in_retargets_kernels(tmp_path):
     assert np.allclose(a, b, rtol=1e-4, atol=1e-7)        # measured: 2.6e-5 at most
 
 
-def test02_bad_name_refused(variant):
+@pytest.mark.skipif(not AVX2, reason="the CPU has no AVX2")
+def test02_avx2_hits_as_accurate_as_native(tmp_path):
+    """On AVX2 kernels the camera rays round differently (Mitsuba's sensor code), so
+    the hits are compared with the float64 reference on each target's own rays: the
+    same bound as the core benchmark's (p99 <= 2e-5 cells), no hit/miss disagreement."""
+    from isomitsuba import reference
+    from isomitsuba.data import brainsmall_path
+    from isomitsuba.volume import read_volume
+    vol = read_volume(brainsmall_path()).data.astype(np.float32)
+    for isa in (None, "avx2"):
+        h = run_child(tmp_path / (isa or "native"), isa)["hits"]
+        o, d, m = np.array(h["o"]), np.array(h["d"]), np.array(h["to_grid"])
+        t = np.array([np.inf if v is None else v for v in h["t"]])
+        ref = reference.first_hit_world(vol, 35.0, o, d, m)
+        assert np.array_equal(np.isfinite(t), np.isfinite(ref)), isa
+        both = np.isfinite(ref)
+        assert both.sum() > 300
+        err = np.abs(t[both] - ref[both]) * np.linalg.norm(d[both] @ m[:3, :3].T, axis=1)
+        assert np.percentile(err, 99) <= 2e-5 and err.max() <= 1e-4, (isa, err.max())
+
+
+def test03_bad_name_refused(variant):
     from isomitsuba import isa
     with pytest.raises(ParameterError, match='Invalid llvm ISA "avx3".*native, avx2'):
         isa.set_llvm_isa("avx3")
