@@ -127,6 +127,27 @@ def decompress(path, fileobj, encoding: str, n_bytes: int, *, at_most=False) -> 
     return bytes(out)
 
 
+def map_samples(path, dtype, count: int, offset: int, shape, order: str = "C"):
+    """The ``count`` samples of ``dtype`` at byte ``offset`` of the file ``path`` as a
+    read-only memory map of shape ``shape`` (``np.memmap``, mode ``'r'``): nothing is
+    read until touched, and the pages touched stay the kernel's page cache, which the
+    readers and the grid store release behind them (:func:`~.volume.release_pages`).
+    The caller has checked the file's size. An empty selection is an empty array (the
+    Volume refuses it with its own message).
+
+    A mapped file must not be rewritten in place while its Volume lives (the samples
+    would change under it, or vanish: a truncated file's pages fault); tools that write
+    a new file and rename it over the old one are safe."""
+    dtype = np.dtype(dtype)
+    if count == 0:
+        return np.empty(shape, dtype)
+    try:
+        return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=tuple(shape),
+                         order=order)
+    except (ValueError, OSError, OverflowError) as e:
+        raise VolumeFormatError(f"{path}: cannot map the samples: {e}") from e
+
+
 @contextmanager
 def naming(path) -> Iterator[None]:
     """Prefix a :class:`VolumeDataError` raised inside with the file's path (the same

@@ -26,7 +26,7 @@ import struct
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import make_volume
+from ._common import make_volume, map_samples
 from .volume import Volume, check_fits
 
 HEADER_SIZE = 62
@@ -51,7 +51,8 @@ def read_den(path: str | os.PathLike, *, nan=None) -> Volume:
     The header is checked in full before any data is allocated: magic number,
     ``map_len >= 1`` on every axis, ``map_length == prod(map_len)``, and a file size
     of exactly ``62 + map_length`` bytes (truncated files and trailing bytes are both
-    refused). Data come back as float32 in (Z, Y, X) order, spacing 1, origin 0.
+    refused). Data come back as uint8 in (Z, Y, X) order (memory-mapped), spacing 1,
+    origin 0.
     """
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
@@ -92,10 +93,10 @@ def read_den(path: str | os.PathLike, *, nan=None) -> Volume:
                 f"found {size}")
         check_fits(map_length, 1, f"{path}: .den dimensions")
 
-        # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
-        data = np.fromfile(f, dtype=np.uint8, count=map_length)
+    # ---------------- Data: x fastest, so (Z, Y, X) is the file's layout, mapped
     nx, ny, nz = map_len
-    return make_volume(path, data.reshape(nz, ny, nx), nan=nan)
+    data = map_samples(path, np.uint8, map_length, HEADER_SIZE, (nz, ny, nx))
+    return make_volume(path, data, nan=nan)
 
 
 def write_den(path: str | os.PathLike, data, byteorder: str = "<") -> None:

@@ -9,8 +9,9 @@ world = **RAS+ millimetres**): nibabel's ``get_best_affine()``, i.e. the sform i
 ``sform_code > 0``, else the qform if ``qform_code > 0``, else nibabel's fallback
 (pixdim scaling, centred, x mirrored as in Analyze).
 
-Samples: ``scl_slope`` / ``scl_inter`` are applied (nibabel's rules: a slope of 0 or
-NaN means none); 8/16/32/64-bit integers and 32/64-bit floats are accepted, RGB and
+Samples: an uncompressed file without scaling is memory-mapped (no copy: the samples
+are read once, by the grid store); ``scl_slope`` / ``scl_inter`` are applied through
+nibabel otherwise (nibabel's rules: a slope of 0 or NaN means none); 8/16/32/64-bit integers and 32/64-bit floats are accepted, RGB and
 complex types refused. Extra dimensions: size-1 axes beyond the third are dropped; one
 larger axis (time points, or the vector components of ``intent`` 1007) is a channel
 axis, refused unless ``channel`` selects one entry.
@@ -32,7 +33,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import (channel_index, check_samples, check_size, decompress, make_volume,
-                      no_channels, require)
+                      map_samples, no_channels, require)
 from .volume import Volume
 
 GZIP_MAGIC = b"\x1f\x8b"
@@ -159,6 +160,15 @@ def read_nifti(path: str | os.PathLike, *, channel: int | None = None,
                        what=f"NIfTI file (vox_offset {vox_offset} + data for shape "
                             f"{shape} {dtype})")
             source = f
+
+        # ---------------- Unscaled uncompressed data: mapped, not read (no copy); the
+        # file is (i, j, k, ...) with i fastest, i.e. Fortran order
+        slope, inter = header.get_slope_inter()
+        if not compressed and slope in (None, 1.0) and inter in (None, 0.0):
+            count = n_bytes // dtype.itemsize
+            array = map_samples(path, dtype, count, vox_offset, shape, "F")[tuple(index)]
+            return make_volume(path, array.transpose(2, 1, 0), to_object=affine,
+                               frame="RAS", nan=nan)
 
         # ---------------- Data through nibabel's proxy (scaling included), one channel
         from nibabel.spatialimages import HeaderDataError

@@ -3,7 +3,8 @@
 The file carries no geometry: pass ``spacing`` / ``origin`` (X, Y, Z) or get 1 and 0.
 Pickles are never loaded (``allow_pickle=False``): an object array is refused with a
 message, not executed. The header (dtype, shape) is read and checked before the data
-are mapped (``mmap_mode='r'``), so an absurd shape is refused without allocating.
+are mapped (``np.memmap``, read-only), so an absurd shape is refused without allocating,
+and the samples are read once, when the grid store copies them to the device.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import tokenize
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import drop_size1, make_volume
+from ._common import drop_size1, make_volume, map_samples
 from .volume import Volume, check_fits
 
 MAGIC = np.lib.format.MAGIC_PREFIX
@@ -79,7 +80,9 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
     """Read a 3-D (Z, Y, X) numeric array from a ``.npy`` file into a :class:`Volume`.
 
     ``spacing`` and ``origin`` are in (X, Y, Z) order; default 1 and (0, 0, 0).
-    Bool, integer and floating dtypes are accepted and converted to float32.
+    Bool, integer and floating dtypes are accepted: the stored types
+    (:data:`~.volume.STORED_DTYPES`) are memory-mapped from the file, not copied, the
+    others converted to float32.
     """
     with open(path, "rb") as f:
         shape, dtype, offset, fortran = _read_header(path, f, with_order=True)
@@ -94,16 +97,12 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
             f"{path}: truncated .npy file: expected {expected} bytes for shape {shape} "
             f"{dtype}, found {size}")
 
-    # ---------------- One copy: the samples read straight into their array (no mapped
-    # pages beside it, and the Volume does not hold the file open)
-    try:
-        with open(path, "rb") as f:
-            f.seek(offset)
-            data = np.fromfile(f, dtype=dtype, count=count)
-        data = (np.ascontiguousarray(data.reshape(shape, order="F")) if fortran
-                else data.reshape(shape)).reshape(spatial)
-    except (ValueError, EOFError, OSError, OverflowError) as e:
-        raise VolumeFormatError(f"{path}: malformed .npy file: {e}") from e
+    # ---------------- No copy: the samples mapped from the file (np.memmap, read-only);
+    # a Fortran-order file is made C-contiguous by the Volume (its one copy)
+    data = map_samples(path, dtype, count, offset, shape, "F" if fortran else "C")
+    if fortran:
+        data = np.ascontiguousarray(data)
+    data = data.reshape(spatial)
     return make_volume(path, data,
                        spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
                        origin=(0.0, 0.0, 0.0) if origin is None else origin, nan=nan)

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
 from ._common import (channel_index, check_samples, check_size, decompress, make_volume,
-                      no_channels, regular_file_size, require)
+                      map_samples, no_channels, regular_file_size, require)
 from .volume import Volume
 
 MAGIC = b"NRRD"
@@ -315,11 +315,8 @@ def _read_samples(path, src, src_size, encoding, dtype, count, n_bytes, byte_ski
         else:
             check_size(path, expected=n_bytes, found=found,
                        what=f"NRRD data for {count} {dtype.name} samples")
-        src.seek(start)
-        data = np.fromfile(src, dtype=dtype, count=count)
-        if data.size != count:
-            raise VolumeFormatError(f"{path}: expected {count} samples, read {data.size}")
-        return data
+        # Mapped, not read (no copy); the file's size was checked above
+        return map_samples(src.name, dtype, count, start, (count,))
     if encoding == "ascii":
         if byte_skip == -1:
             raise VolumeFormatError(f"{path}: NRRD 'byte skip: -1' needs binary data")

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import VolumeFormatError
-from ._common import check_samples, check_size, make_volume, regular_file_size
+from ._common import (check_samples, check_size, make_volume, map_samples,
+                      regular_file_size)
 from .volume import Volume
 
 # Sample types a raw file may hold, by the names used in file names and parameters.
@@ -104,13 +105,11 @@ def read_raw(path: str | os.PathLike, dims=None, dtype=None, byteorder: str = "<
     check_size(path, expected=count * dt.itemsize, found=size,
                what=f"raw file for {shape_xyz} (X, Y, Z) {dt.name} samples")
 
-    # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
-    data = np.fromfile(path, dtype=dt, count=count)
-    if data.size != count:  # the file changed under us
-        raise VolumeFormatError(f"{path}: expected {count} samples, read {data.size}")
+    # ---------------- Data: x fastest, so (Z, Y, X) is the file's layout, mapped (no
+    # copy; another byte order than the host's is converted by the Volume)
     nx, ny, nz = shape_xyz
-    return make_volume(path, data.reshape(nz, ny, nx), spacing=spacing, origin=origin,
-                       nan=nan)
+    data = map_samples(path, dt, count, 0, (nz, ny, nx))
+    return make_volume(path, data, spacing=spacing, origin=origin, nan=nan)
 
 
 def write_raw(path: str | os.PathLike, data, byteorder: str = "<") -> None:

@@ -30,7 +30,7 @@ import struct
 import numpy as np
 
 from ..errors import VolumeDataError, VolumeFormatError
-from ._common import make_volume
+from ._common import make_volume, map_samples
 from .volume import Volume, check_fits
 
 HEADER_SIZE = 48
@@ -109,10 +109,9 @@ def read_vol(path: str | os.PathLike, *, nan=None) -> Volume:
         check_fits(count, 4, f"{path}: .vol dimensions {(nx, ny, nz)}")
         spacing, origin = _spacing_origin(path, bbox, (nx, ny, nz))
 
-        # ---------------- Data: x fastest, so (Z, Y, X) is a plain reshape
-        data = np.fromfile(f, dtype="<f4", count=count)
-    return make_volume(path, data.reshape(nz, ny, nx), spacing=spacing, origin=origin,
-                       nan=nan)
+    # ---------------- Data: x fastest, so (Z, Y, X) is the file's layout, mapped
+    data = map_samples(path, "<f4", count, HEADER_SIZE, (nz, ny, nx))
+    return make_volume(path, data, spacing=spacing, origin=origin, nan=nan)
 
 
 def write_vol(path: str | os.PathLike, volume: Volume) -> None:

@@ -33,6 +33,7 @@ Placement (grid space -> object space), :meth:`Volume.grid_to_object`:
 
 from __future__ import annotations
 
+import mmap
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -157,6 +158,65 @@ def _is_axis_aligned(m: np.ndarray) -> bool:
     return bool(np.all(np.diag(lin) > 0) and np.count_nonzero(lin - np.diag(np.diag(lin))) == 0)
 
 
+# Samples are scanned (NaN / inf count, value range) this many bytes at a time: no
+# array of the whole volume's size (a bool mask, a float32 copy) is ever made
+SCAN_BYTES = 16 << 20
+
+
+def _chunks(arr: np.ndarray):
+    """``(start, stop)`` flat index ranges of :data:`SCAN_BYTES` over ``arr``."""
+    step = max(1, SCAN_BYTES // max(1, arr.dtype.itemsize))
+    for start in range(0, arr.size, step):
+        yield start, min(arr.size, start + step)
+
+
+def release_pages(array: np.ndarray, start: int, stop: int) -> None:
+    """Drop the resident pages behind ``array.reshape(-1)[start:stop]`` from this
+    process if ``array`` is a read-only memory map of a file (``np.memmap``): they stay
+    in the kernel's page cache and are read again from it if touched, but no longer
+    count in the process's memory. A no-op for any other array (anonymous memory is
+    never released: MADV_DONTNEED would zero it)."""
+    mm = getattr(array, "_mmap", None)
+    if (mm is None or not hasattr(mm, "madvise") or getattr(array, "mode", None) != "r"
+            or stop <= start):
+        return
+    base = np.frombuffer(mm, dtype=np.uint8).ctypes.data
+    item = array.dtype.itemsize
+    lo = array.ctypes.data + start * item - base
+    hi = array.ctypes.data + stop * item - base
+    lo -= lo % mmap.PAGESIZE
+    hi = min(len(mm), hi + -hi % mmap.PAGESIZE)
+    if 0 <= lo < hi:
+        mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+
+
+def scan_samples(arr: np.ndarray) -> tuple[int, int, float, float]:
+    """``(bad, first, lo, hi)`` of C-contiguous samples, chunk by chunk: the number of
+    NaN / +-inf samples, the flat index of the first (-1: none), and the min and max of
+    the finite ones (+inf / -inf if there are none). A memory-mapped file's pages are
+    released behind each chunk (:func:`release_pages`): scanning a file
+    leaves it in the page cache, not in the process's memory."""
+    flat = arr.reshape(-1)
+    bad, first, lo, hi = 0, -1, float("inf"), float("-inf")
+    for start, stop in _chunks(arr):
+        part = flat[start:stop]
+        if part.dtype.kind == "f":
+            finite = np.isfinite(part)
+            n_bad = part.size - int(np.count_nonzero(finite))
+            if n_bad:
+                if first < 0:
+                    first = start + int(np.argmin(finite))
+                bad += n_bad
+                if n_bad < part.size:
+                    lo = min(lo, float(np.min(part, where=finite, initial=np.inf)))
+                    hi = max(hi, float(np.max(part, where=finite, initial=-np.inf)))
+                release_pages(flat, start, stop)
+                continue
+        lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
+        release_pages(flat, start, stop)
+    return bad, first, lo, hi
+
+
 class NonFiniteError(VolumeDataError):
     """Samples are NaN or +-inf and no ``nan`` value was given; ``count`` says how
     many (``isomitsuba info`` reports it)."""
@@ -213,7 +273,9 @@ class Volume:
     source_dtype: str = field(default="float32", init=False)
 
     def __post_init__(self):
-        arr = np.asarray(self.data)
+        # A memory map of a file stays one (np.asarray would drop what releases its
+        # pages: release_pages)
+        arr = self.data if isinstance(self.data, np.memmap) else np.asarray(self.data)
         if arr.ndim != 3:
             raise VolumeDataError(
                 f"volume data must be a 3-D array in (Z, Y, X) order, got {arr.ndim}-D "
@@ -229,22 +291,25 @@ class Volume:
         object.__setattr__(self, "source_dtype", str(arr.dtype))
         stored = arr.dtype.newbyteorder("=") if arr.dtype.name in STORED_DTYPES \
             else np.dtype(np.float32)
-        with np.errstate(over="ignore"):  # float64 beyond float32's range -> inf, below
-            arr = np.ascontiguousarray(arr, dtype=stored)
-        bad = ~np.isfinite(arr) if arr.dtype.kind == "f" else np.zeros((1, 1, 1), bool)
-        if bad.any():
-            k, j, i = np.argwhere(bad)[0]
+        if arr.dtype != stored or not arr.flags.c_contiguous:
+            # The one conversion: another type, byte order or memory order (a memory
+            # map of a file in the host's order and layout is kept as it is)
+            with np.errstate(over="ignore"):  # float64 beyond float32's range -> inf
+                arr = np.ascontiguousarray(arr, dtype=stored)
+        bad, first, lo, hi = scan_samples(arr)
+        if bad:
+            k, j, i = np.unravel_index(first, arr.shape)
             if self.nan is None:
                 raise NonFiniteError(
-                    f"volume contains {int(bad.sum())} NaN/inf samples (first at x={i}, "
+                    f"volume contains {bad} NaN/inf samples (first at x={i}, "
                     f"y={j}, z={k}: {arr[k, j, i]}): give the option nan=VALUE to read "
                     f"them as VALUE (e.g. the background; nan=min: the smallest finite "
                     f"sample), or clean the data first (values beyond float32's range "
-                    f"count as inf)", count=int(bad.sum()))
+                    f"count as inf)", count=bad)
             if isinstance(self.nan, str) and self.nan == "min":
-                if bad.all():
+                if bad == arr.size:
                     raise VolumeDataError("nan=min: the volume has no finite sample")
-                fill = float(np.min(arr, where=~bad, initial=np.inf))
+                fill = lo
             else:
                 try:
                     fill = float(self.nan)
@@ -256,15 +321,20 @@ class Volume:
                 raise VolumeDataError(f"nan must be a finite {arr.dtype} value or 'min', "
                                       f"got {self.nan!r}")
             object.__setattr__(self, "nan", fill)
-            arr = arr.copy()  # never the caller's array
-            arr[bad] = fill
-            object.__setattr__(self, "nonfinite", int(bad.sum()))
+            arr = np.array(arr)  # never the caller's array (nor the file)
+            flat = arr.reshape(-1)
+            for start, stop in _chunks(arr):
+                part = flat[start:stop]
+                part[~np.isfinite(part)] = fill
+            object.__setattr__(self, "nonfinite", bad)
+            fill = float(arr.dtype.type(fill))
+            lo, hi = min(lo, fill), max(hi, fill)
         if self.frame not in FRAMES:
             raise VolumeDataError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         arr.setflags(write=False)
         object.__setattr__(self, "data", arr)
         # Cached: iso-value checks (every set_iso) must not rescan the samples
-        object.__setattr__(self, "_range", (float(arr.min()), float(arr.max())))
+        object.__setattr__(self, "_range", (lo, hi))
         self._set_geometry()
 
     def _set_geometry(self):
