@@ -19,6 +19,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .volume.volume import release_pages
+
 # Corner offsets in the order c[i + 2j + 4k]
 CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
 
@@ -67,22 +69,83 @@ def upload(array: np.ndarray):
 SAMPLE_BYTES = {"uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "float16": 2, "float32": 4}
 
 
+# Samples are copied to the device in chunks of about this many bytes: a memory-mapped
+# file's pages are released after each chunk (release_pages), so that the file's pages
+# and the device buffer are not both resident
+CHUNK_BYTES = 16 << 20
+
+
 def upload_samples(array: np.ndarray):
     """``(buffer, dtype)``: the samples ``array`` on the device in their own type
     (:data:`SAMPLE_BYTES` bytes each; ``dtype`` the type's name), widened to float32 by
     :meth:`GridStore.value`. Types not listed, and every type in scalar variants, are
-    stored as float32 (:func:`upload`)."""
+    stored as float32 (:func:`upload`).
+
+    At most one copy in JIT variants:
+
+    - samples in host memory already in the buffer's layout (C-contiguous, little-endian,
+      a whole number of 32-bit words for the packed types; e.g. a ``data`` tensor's
+      zero-copy view) become the buffer without a copy: on the LLVM backend a Dr.Jit
+      array made from a numpy array maps its memory (and keeps it alive);
+    - otherwise (a memory-mapped file, another byte order, a partial last word) the
+      Dr.Jit buffer is allocated once (``dr.empty``) and filled through its zero-copy
+      numpy view, :data:`CHUNK_BYTES` at a time, releasing a memory map's pages behind
+      each chunk: the buffer owns the samples, and rewriting the file cannot reach it.
+    """
     name = np.dtype(array.dtype).name
-    if name not in SAMPLE_BYTES or name == "float32" or not dr.is_jit_v(mi.Float):
+    if not dr.is_jit_v(mi.Float):
         return upload(array), "float32"
-    flat = np.ascontiguousarray(array).ravel()
-    if name == "float16":
-        return dr.copy(mi.Float16(flat)), name
-    per_word = 4 // flat.dtype.itemsize
-    if flat.size % per_word:
-        flat = np.concatenate([flat, np.repeat(flat[-1:], per_word - flat.size % per_word)])
-    words = flat.astype("<" + flat.dtype.char, copy=False).view("<u4")
-    return dr.copy(mi.UInt32(words)), name
+    if name not in SAMPLE_BYTES:
+        name = "float32"
+    flat = array.reshape(-1)            # a view: the Volume's samples are C-contiguous
+    n = flat.size
+    # ---- No copy: host memory already laid out as the buffer
+    per_word = 4 // SAMPLE_BYTES[name]
+    mapped = getattr(array, "_mmap", None) is not None
+    layout = (flat.dtype == np.dtype(name).newbyteorder("<") and flat.flags.c_contiguous
+              and n % per_word == 0 and dr.backend_v(mi.Float) == dr.JitBackend.LLVM)
+    if layout and not mapped:
+        if name == "float32":
+            return mi.Float(flat), name
+        if name == "float16":
+            return mi.Float16(flat), name
+        return mi.UInt32(flat.view("<u4")), name
+    # ---- One copy, chunk by chunk, into a buffer of Dr.Jit's own
+    if name == "float32":
+        buffer = dr.empty(mi.Float, n)
+        view = buffer.numpy()
+    elif name == "float16":
+        buffer = dr.empty(mi.Float16, n)
+        view = buffer.numpy()
+    else:
+        buffer = dr.empty(mi.UInt32, -(-n // per_word))
+        # Sample i in bits [b (i % k), b (i % k + 1)) of word i // k: the little-endian
+        # view of the words as samples (whatever the host's order)
+        view = buffer.numpy().view(np.dtype(name).newbyteorder("<"))
+        view[n:] = flat[-1]             # padding of the last word: the last sample
+    step = max(1, CHUNK_BYTES // max(1, flat.dtype.itemsize))
+    with np.errstate(over="ignore"):    # float64 beyond float32's range -> +-inf
+        for start in range(0, n, step):
+            stop = min(n, start + step)
+            view[start:stop] = flat[start:stop]
+            release_pages(flat, start, stop)
+    return buffer, name
+
+
+def host_samples(values, dtype: str, shape_zyx) -> np.ndarray | None:
+    """A read-only zero-copy numpy view of the device samples ``values`` (of stored type
+    ``dtype``, :func:`upload_samples`) as a (Z, Y, X) array of that type, where the
+    device memory is host memory (LLVM); None elsewhere. What is built on the CPU from
+    the samples (min-max bricks, precomputed normals) reads this, not the file again."""
+    if not (dr.is_jit_v(mi.Float) and dr.backend_v(mi.Float) == dr.JitBackend.LLVM):
+        return None
+    n = int(np.prod(shape_zyx))
+    view = values.numpy()
+    if dtype not in ("float32", "float16"):
+        view = view.view(np.dtype(dtype).newbyteorder("<"))
+    view = view[:n].reshape(shape_zyx)
+    view.flags.writeable = False
+    return view
 
 
 def trilinear(c, u):

@@ -152,8 +152,8 @@ import numpy as np
 
 from . import attach
 from .cell import make_method
-from .grid import (CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload,
-                   upload_samples)
+from .grid import (CORNERS, VALUE_EXP, GridStore, host_samples, pow2_scale, trilinear,
+                   upload, upload_samples)
 from .normals import make_normals
 from .normals.exact import exact_gradient
 from .errors import ParameterError, check_choice
@@ -257,8 +257,13 @@ class IsoSurface:
         self._value_scale = float(pow2_scale(max(abs(lo), abs(hi)), -VALUE_EXP, VALUE_EXP))
         if self._value_scale != 1.0:
             v = v * np.float32(self._value_scale)
-        extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
+        # ---- One copy of the samples: file (a memory map) or tensor -> the device buffer;
+        # what the CPU builds from them next reads that buffer (zero-copy on LLVM), so
+        # the file's pages are touched once (grid.upload_samples, docs/volumes.md)
         values, dtype = upload_samples(v)
+        host = host_samples(values, dtype, v.shape)
+        v = v if host is None else host
+        extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
         grid = GridStore(values=values, shape_xyz=self.volume.shape_xyz, dtype=dtype,
                          **extra)
         # Min-max bricks on the CPU, built per size on first use: the clip box of every
