@@ -102,8 +102,8 @@ def load_volume(props) -> Volume:
             level=get(props, "level"), memory=get(props, "memory"))   # Zarr (info --level)
         volume = _read_shared(path, options)
     else:
-        volume = Volume(np.array(data), spacing=1.0 if spacing is None else spacing,
-                        origin=origin, nan=nan)
+        volume = _data_shared(data, dict(spacing=1.0 if spacing is None else spacing,
+                                         origin=origin, nan=nan))
     return volume.capped() if _flag("cap", get(props, "cap", False)) else volume
 
 
@@ -127,6 +127,39 @@ def _read_shared(path, options: dict) -> Volume:
     if volume is None:
         volume = read_volume(path, **options)
         _SHARED[key] = volume
+    return volume
+
+
+def host_array(data) -> np.ndarray:
+    """``data`` (a Dr.Jit tensor or array, a numpy array, anything array-like) as a numpy
+    array, without a copy where the memory allows: a Dr.Jit tensor of the LLVM backend
+    is host memory, and ``.numpy()`` gives a zero-copy view of it (CUDA tensors are
+    copied to the host: the min-max bricks are built on the CPU)."""
+    if type(data).__module__.startswith("drjit") and hasattr(data, "numpy"):
+        return data.numpy()
+    return np.asarray(data)
+
+
+# Volumes made from ``data`` by load_volume, while any shape holds them: several
+# iso-surfaces of one tensor (same options) share one Volume, hence one grid store. Only
+# Volumes whose samples are the tensor's memory (no conversion) are shared: they keep the
+# tensor alive, so its Dr.Jit variable index (or id) cannot name another one meanwhile.
+_SHARED_DATA = weakref.WeakValueDictionary()
+
+
+def _data_shared(data, options: dict) -> Volume:
+    """``Volume(data, **options)`` (no copy where :func:`host_array` gives a view in a
+    stored type), or the Volume already made from the same tensor and options."""
+    host = host_array(data)
+    array = getattr(data, "array", None)
+    ident = (type(data).__name__, getattr(array, "index", None), id(data)
+             if array is None else None, host.shape, repr(sorted(options.items())))
+    volume = _SHARED_DATA.get(ident)
+    if volume is not None and np.may_share_memory(volume.data, host):
+        return volume
+    volume = Volume(host, **options)
+    if host.size and np.may_share_memory(volume.data, host):
+        _SHARED_DATA[ident] = volume
     return volume
 
 
