@@ -1,0 +1,152 @@
+"""Load time and peak memory of one volume file, file -> Volume -> grid store (issue 12,
+items 1-2: one copy from file to device).
+
+Writes an N^3 gyroid clipped to a ball (``isomitsuba.study.fields.gyroid_ball``) once
+per format and sample type into ``--dir`` (kept: the files are large), then, per file
+and round, a child process that warms Dr.Jit up on an 8^3 volume, resets its peak
+(``/proc/self/clear_refs``), reads the file (``read_volume``: the *load*) and builds the
+shape (``IsoSurface``: upload, min-max bricks, distances, clip box: the *build*), and
+reports the peak resident memory it added (``VmHWM``, file-backed pages included), the
+anonymous and file-backed memory held after, and both times. The file is in the page
+cache (just written or read by an earlier round): no disk time is measured.
+
+``--src DIR`` imports isomitsuba from another checkout (e.g. ``git archive`` of an
+older revision) for before / after comparisons; ``--rounds`` children per file, the
+median reported. Prints one markdown table row per file on stdout, progress on stderr.
+
+    .venv/bin/python scripts/bench_load.py --n 512 --dtype uint16 float32 --format npy raw
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+CHILD = r"""
+import gc, json, sys, time
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+import isomitsuba
+isomitsuba.set_variant("llvm_ad_rgb")
+from isomitsuba.shape import IsoSurface
+from isomitsuba.volume import read_volume
+
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+
+IsoSurface((np.random.default_rng(0).random((8, 8, 8)) * 200).astype(sys.argv[3]),
+           iso=100.5)
+for module in ("nrrd", "nibabel"):     # the readers' libraries: imported, not measured
+    __import__(module)
+tensor = None
+if sys.argv[5] == "tensor":            # a data= tensor made before the measurement
+    import drjit as dr
+    from isomitsuba.volume.params import load_volume
+    kind = {"float32": dr.llvm.TensorXf, "uint8": dr.llvm.TensorXu8,
+            "float16": dr.llvm.TensorXf16}[sys.argv[3]]
+    tensor = kind(np.load(sys.argv[2]))
+    dr.eval(tensor)
+gc.collect()
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")
+base, anon, file = status("VmRSS"), status("RssAnon"), status("RssFile")
+t0 = time.perf_counter()
+volume = read_volume(sys.argv[2]) if tensor is None else load_volume({"data": tensor})
+t1 = time.perf_counter()
+shape = IsoSurface(volume, iso=float(sys.argv[4]))
+t2 = time.perf_counter()
+print(json.dumps({"load": t1 - t0, "build": t2 - t1, "peak": status("VmHWM") - base,
+                  "anon": status("RssAnon") - anon, "file": status("RssFile") - file,
+                  "stored": shape._grid.dtype}))
+"""
+
+# "tensor": the .npy file's samples as a Dr.Jit tensor of their type, passed as data=
+WRITERS = ("npy", "raw", "nrrd", "nii", "tensor")
+
+
+def write(path: Path, fmt: str, data) -> None:
+    """``data`` ((Z, Y, X)) as a file of format ``fmt``, in its own sample type."""
+    import numpy as np
+    if fmt in ("npy", "tensor"):
+        np.save(path, data)
+    elif fmt == "raw":
+        path.write_bytes(b"")
+        with open(path, "wb") as f:
+            for k in range(data.shape[0]):
+                f.write(np.ascontiguousarray(data[k], data.dtype.newbyteorder("<")).tobytes())
+    elif fmt == "nrrd":
+        import nrrd
+        nrrd.write(str(path), data, {"encoding": "raw"}, index_order="C")
+    elif fmt == "nii":
+        import nibabel as nib
+        nib.save(nib.Nifti1Image(data.transpose(2, 1, 0), np.eye(4)), str(path))
+    else:
+        raise ValueError(fmt)
+
+
+def file_for(directory: Path, fmt: str, n: int, dtype: str) -> Path:
+    """The test file of ``fmt``, N^3, ``dtype``: written on first use."""
+    ext = {"npy": ".npy", "raw": ".raw", "nrrd": ".nrrd", "nii": ".nii",
+           "tensor": ".npy"}[fmt]
+    path = directory / f"gyroid_{n}x{n}x{n}_{dtype}{ext}"
+    if not path.exists():
+        import numpy as np
+        from isomitsuba.study.fields import gyroid_ball
+        print(f"writing {path}", file=sys.stderr)
+        data = np.ascontiguousarray(gyroid_ball(n, np.dtype(dtype)))
+        write(path, fmt, data)
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, nargs="+", default=[512])
+    parser.add_argument("--dtype", nargs="+", default=["uint16", "float32"])
+    parser.add_argument("--format", nargs="+", default=["npy", "raw"], choices=WRITERS)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--dir", type=Path, default=Path("/tmp/isomitsuba_bench_load"))
+    parser.add_argument("--src", type=Path, default=Path(__file__).resolve().parents[1],
+                        help="checkout to import isomitsuba from (default: this one)")
+    args = parser.parse_args(argv)
+    args.dir.mkdir(parents=True, exist_ok=True)
+    with open("/proc/loadavg") as f:
+        load = f.read().split()[:3]
+    print(f"src {args.src}, load average {' '.join(load)}, {args.rounds} rounds, medians")
+    print("| file | stored | load s | build s | peak MiB | peak / sample bytes | "
+          "anon after MiB | file-backed after MiB |")
+    print("|---|---|---|---|---|---|---|---|")
+    for n in args.n:
+        for dtype in args.dtype:
+            for fmt in args.format:
+                path = file_for(args.dir, fmt, n, dtype)
+                iso = 100.5                 # the gyroid's level (0 .. 200 in every type)
+                rows = []
+                for r in range(args.rounds):
+                    out = subprocess.run(
+                        [sys.executable, "-c", CHILD, str(args.src), str(path), dtype,
+                         str(iso), fmt], capture_output=True, text=True, timeout=900)
+                    if out.returncode:
+                        print(out.stderr, file=sys.stderr)
+                        raise SystemExit(f"child failed on {path}")
+                    rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+                    print(f"{path.name} round {r}: {rows[-1]}", file=sys.stderr)
+                med = {k: statistics.median(row[k] for row in rows)
+                       for k in ("load", "build", "peak", "anon", "file")}
+                samples = n ** 3 * __import__("numpy").dtype(dtype).itemsize
+                mib = 1 << 20
+                name = path.name if fmt != "tensor" else f"data= tensor ({dtype}, {n}^3)"
+                print(f"| {name} | {rows[0]['stored']} | {med['load']:.2f} | "
+                      f"{med['build']:.2f} | {med['peak'] / mib:.0f} | "
+                      f"{med['peak'] / samples:.2f} | {med['anon'] / mib:.0f} | "
+                      f"{med['file'] / mib:.0f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
