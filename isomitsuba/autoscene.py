@@ -185,6 +185,26 @@ def resolve_source(source, reader_options: dict) -> tuple[Volume, str | None]:
     return load_volume({"filename": path, **reader_options}), path
 
 
+# Dr.Jit tensor types by stored sample type (Dr.Jit 1.5 has no 16-bit integer tensors)
+_TENSORS = {"uint8": "TensorXu8", "int8": "TensorXi8", "float16": "TensorXf16",
+            "float32": "TensorXf"}
+
+
+def data_tensor(volume: Volume):
+    """The samples of ``volume`` as a tensor of the current variant for the shape's
+    ``data``, in their own type where Dr.Jit has a tensor of it (uint8, int8, float16,
+    float32: on the LLVM backend the tensor maps the Volume's memory, no copy), else
+    ``mi.TensorXf`` (uint16 and int16 are widened to float32: a copy of 4 bytes per
+    sample; pass a file instead to keep them at 2)."""
+    import importlib
+    import mitsuba as mi
+    name = _TENSORS.get(volume.data.dtype.name)
+    if name is None:
+        return mi.TensorXf(volume.data)
+    module = importlib.import_module(type(mi.TensorXf(0.0)).__module__)
+    return getattr(module, name)(volume.data)
+
+
 def volume_scene(source: str | os.PathLike | Volume, *, iso: float | None = None,
                  view: str = "iso", size=512, spp: int = DEFAULT_SPP,
                  integrator: str = "isodirect", method: str | None = None,
@@ -214,7 +234,8 @@ def volume_scene(source: str | os.PathLike | Volume, *, iso: float | None = None
     The dict holds plain numbers, strings and nested lists only (with a file source),
     so :func:`isomitsuba.scenexml.to_xml` writes an XML file that loads to the same
     scene, bit for bit. With a :class:`Volume` source the shape gets ``data`` and a
-    ``to_world`` instead (``mi.TensorXf``: needs a variant set).
+    ``to_world`` instead (a tensor of the samples' own type, :func:`data_tensor`: needs a
+    variant set).
     """
     volume, path = resolve_source(source, {k: v for k, v in reader_options.items()
                                            if v is not None})
@@ -244,7 +265,7 @@ def volume_scene(source: str | os.PathLike | Volume, *, iso: float | None = None
         shape.update({k: v for k, v in reader_options.items() if v is not None})
     else:
         import mitsuba as mi
-        shape["data"] = mi.TensorXf(volume.data)
+        shape["data"] = data_tensor(volume)
         shape["to_world"] = mi.ScalarTransform4d(volume.grid_to_object().tolist())
 
     # ---------------- Camera, film, lights

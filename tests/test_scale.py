@@ -170,35 +170,79 @@ def test05_no_recompiles_on_iso_change_512(mi, dr):
 RSS_SCRIPT = r"""
 import gc, json, sys
 import numpy as np
+import drjit as dr
 import isomitsuba
 isomitsuba.set_variant("llvm_ad_rgb")
 from isomitsuba.shape import IsoSurface
+import nrrd, nibabel                     # the readers' libraries, imported beforehand
 
 def status(key):
     with open("/proc/self/status") as f:
         return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
 
-# Warm up (Dr.Jit's first kernels, the thread pool), then reset the peak
-IsoSurface((np.random.default_rng(0).random((8, 8, 8)) * 200).astype(sys.argv[2]),
+# Warm up (Dr.Jit's first kernels, the thread pool)
+IsoSurface((np.random.default_rng(0).random((8, 8, 8)) * 200).astype(sys.argv[1]),
            iso=100.5)
-gc.collect()
-with open("/proc/self/clear_refs", "w") as f:
-    f.write("5")
-base = status("VmRSS")
-shape = IsoSurface({"filename": sys.argv[1], "iso": 500.5})
-print(json.dumps({"peak": status("VmHWM") - base, "now": status("VmRSS") - base}))
+for kind, path in zip(sys.argv[2::2], sys.argv[3::2]):
+    # A data= tensor exists before the load (it is the user's); a file is only a path
+    source = {"filename": path} if kind == "file" else {
+        "data": getattr(dr.llvm.ad, kind)(np.load(path))}
+    dr.eval(source.get("data"))
+    gc.collect()
+    dr.flush_malloc_cache()              # the last load's buffers, back to the system
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")                     # reset the peak (VmHWM) to the current RSS
+    base, file = status("VmRSS"), status("RssFile")
+    shape = IsoSurface({**source, "iso": 100.5})
+    print(json.dumps({"what": kind + " " + path.rsplit("/", 1)[-1],
+                      "peak": status("VmHWM") - base, "now": status("VmRSS") - base,
+                      "file": status("RssFile") - file}), flush=True)
+    del shape, source
 """
+
+# The formats and data= tensors each sample type is loaded from (the memory-mapped ones,
+# and the Dr.Jit tensor of the type where there is one: no 16-bit integer tensors)
+RSS_SOURCES = {"uint8": ["npy", "raw", "den", "nrrd", "nii", "TensorXu8"],
+               "uint16": ["npy", "raw", "nrrd", "nii"],
+               "float32": ["npy", "raw", "vol", "nrrd", "nii", "TensorXf"]}
+
+
+def write_as(path, fmt, v):
+    """``v`` ((Z, Y, X)) as a file of ``fmt`` in its own sample type; the path."""
+    import nibabel
+    import nrrd
+    from isomitsuba.volume.den import write_den
+    from isomitsuba.volume.vol import write_vol
+    from isomitsuba.volume import Volume
+    if fmt == "raw":
+        n = v.shape[0]
+        path = path.with_name(f"v_{n}x{n}x{n}_{v.dtype.name}.raw")
+        v.tofile(path)
+    elif fmt == "npy":
+        np.save(path, v)
+    elif fmt == "den":
+        write_den(path, v)
+    elif fmt == "vol":
+        write_vol(path, Volume(v))
+    elif fmt == "nrrd":
+        nrrd.write(str(path), v, {"encoding": "raw"}, index_order="C")
+    elif fmt == "nii":
+        nibabel.save(nibabel.Nifti1Image(v.transpose(2, 1, 0), np.eye(4)), str(path))
+    return path
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("dtype", ["uint16", "float32"])
+@pytest.mark.parametrize("dtype", ["uint8", "uint16", "float32"])
 def test06_peak_rss_of_a_256_load(tmp_path, dtype):
-    """A 256^3 .npy through the shape (file -> samples in their own type -> device
-    buffer, min-max bricks, distances): the peak RSS it adds is at most 1.25 x the
-    sample bytes + ACCELERATION_PEAK_BYTES_PER_SAMPLE per sample (measured: 2.14 x
-    and 1.57 x the sample bytes for uint16 and float32; at fae03d8, before issue 12,
-    the same load peaked at 437 MB for either, 13 x and 6.5 x: the map-then-copy
-    read, the float32 widening and the brick build's temporaries)."""
+    """A 256^3 volume through the shape (file or data= tensor -> samples in their own
+    type -> device buffer, min-max bricks, distances), from every memory-mapped format
+    (.npy, raw, .den for uint8, .vol for float32, raw NRRD, NIfTI) and from a Dr.Jit
+    tensor of the type: the peak RSS each load adds (file-backed pages included) is at
+    most 1.25 x the sample bytes + ACCELERATION_PEAK_BYTES_PER_SAMPLE per sample; a
+    tensor's load adds at most 0.25 x the sample bytes + the acceleration structures
+    (no host copy of the samples), and the mapped file's pages are released (file-backed
+    memory after the load < 0.1 x the samples + 2 MiB). At 1ce2364^ (e839f77) the float32
+    tensor load peaked at 96 MiB (1.5 x the samples: np.array copied it)."""
     import json
     import subprocess
     import sys
@@ -207,20 +251,32 @@ def test06_peak_rss_of_a_256_load(tmp_path, dtype):
     g = np.linspace(-1, 1, n, dtype=np.float32)
     v = np.empty((n, n, n), dtype)
     for k in range(n):
-        v[k] = ((g[None, :] ** 2 + g[:, None] ** 2 + g[k] ** 2) * 1000).astype(dtype)
-    path = tmp_path / f"v_{dtype}.npy"
-    np.save(path, v)
+        v[k] = ((g[None, :] ** 2 + g[:, None] ** 2 + g[k] ** 2) * 60).astype(dtype)
+    args = []
+    for fmt in RSS_SOURCES[dtype]:
+        if fmt.startswith("Tensor"):
+            args += [fmt, str(write_as(tmp_path / "t.npy", "npy", v))]
+        else:
+            args += ["file", str(write_as(tmp_path / f"v.{fmt}", fmt, v))]
     del v
-    out = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(path), dtype],
-                         capture_output=True, text=True, timeout=240)
+    out = subprocess.run([sys.executable, "-c", RSS_SCRIPT, dtype, *args],
+                         capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stderr
-    rss = json.loads(out.stdout.strip().splitlines()[-1])
+    rows = [json.loads(line) for line in out.stdout.strip().splitlines()]
+    assert len(rows) == len(RSS_SOURCES[dtype])
     samples = n ** 3 * np.dtype(dtype).itemsize
-    bound = 1.25 * samples + ACCELERATION_PEAK_BYTES_PER_SAMPLE * n ** 3
-    print(f"{dtype}: peak {rss['peak'] / 2**20:.1f} MiB ({rss['peak'] / samples:.2f} x "
-          f"the samples), after {rss['now'] / 2**20:.1f} MiB; bound {bound / 2**20:.1f} MiB")
-    assert rss["now"] >= samples          # the samples are resident once, at least
-    assert rss["peak"] <= bound
+    accel = ACCELERATION_PEAK_BYTES_PER_SAMPLE * n ** 3
+    for rss in rows:
+        tensor = rss["what"].startswith("Tensor")
+        bound = (0.25 if tensor else 1.25) * samples + accel
+        print(f"{dtype} {rss['what']}: peak {rss['peak'] / 2**20:.1f} MiB "
+              f"({rss['peak'] / samples:.2f} x the samples), after {rss['now'] / 2**20:.1f}"
+              f" MiB, file-backed after {rss['file'] / 2**20:.1f} MiB; bound "
+              f"{bound / 2**20:.1f} MiB")
+        if not tensor:
+            assert rss["now"] >= samples          # the samples are resident once, at least
+        assert rss["file"] < 0.1 * samples + (2 << 20), rss
+        assert rss["peak"] <= bound, rss
 
 
 def test07_shapes_of_one_file_share_one_grid_store(mi, dr, tmp_path):

@@ -190,6 +190,22 @@ def release_pages(array: np.ndarray, start: int, stop: int) -> None:
         mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
 
+def _converted(arr: np.ndarray, stored: np.dtype) -> np.ndarray:
+    """``arr`` as a new C-contiguous array of type ``stored`` (float64 beyond float32's
+    range becomes +-inf). A C-contiguous memory map is converted chunk by chunk, its
+    pages released behind each (:func:`release_pages`): a big-endian or float64 file
+    is resident once, as the converted samples, not twice."""
+    with np.errstate(over="ignore"):
+        if not (isinstance(arr, np.memmap) and arr.flags.c_contiguous):
+            return np.ascontiguousarray(arr, dtype=stored)
+        out = np.empty(arr.shape, stored)
+        flat, dst = arr.reshape(-1), out.reshape(-1)
+        for start, stop in _chunks(arr):
+            dst[start:stop] = flat[start:stop]
+            release_pages(flat, start, stop)
+    return out
+
+
 def scan_samples(arr: np.ndarray) -> tuple[int, int, float, float]:
     """``(bad, first, lo, hi)`` of C-contiguous samples, chunk by chunk: the number of
     NaN / +-inf samples, the flat index of the first (-1: none), and the min and max of
@@ -294,8 +310,7 @@ class Volume:
         if arr.dtype != stored or not arr.flags.c_contiguous:
             # The one conversion: another type, byte order or memory order (a memory
             # map of a file in the host's order and layout is kept as it is)
-            with np.errstate(over="ignore"):  # float64 beyond float32's range -> inf
-                arr = np.ascontiguousarray(arr, dtype=stored)
+            arr = _converted(arr, stored)
         bad, first, lo, hi = scan_samples(arr)
         if bad:
             k, j, i = np.unravel_index(first, arr.shape)
