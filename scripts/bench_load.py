@@ -10,6 +10,11 @@ reports the peak resident memory it added (``VmHWM``, file-backed pages included
 anonymous and file-backed memory held after, and both times. The file is in the page
 cache (just written or read by an earlier round): no disk time is measured.
 
+``--upload-ab`` instead times, in this process, interleaved, the file -> device part
+alone for each ``.npy`` file: the old route (``np.fromfile`` into the heap, ``Volume``,
+``upload_samples``, which maps that array) against the current one (``read_volume``:
+the file mapped and scanned, ``upload_samples``: one chunked copy).
+
 ``--src DIR`` imports isomitsuba from another checkout (e.g. ``git archive`` of an
 older revision) for before / after comparisons; ``--rounds`` children per file, the
 median reported. Prints one markdown table row per file on stdout, progress on stderr.
@@ -104,6 +109,42 @@ def file_for(directory: Path, fmt: str, n: int, dtype: str) -> Path:
     return path
 
 
+def upload_ab(paths, rounds: int) -> None:
+    """Old route against the current one, file -> device, interleaved (see module doc)."""
+    import statistics
+    import time
+    import numpy as np
+    import drjit as dr
+    import isomitsuba
+    isomitsuba.set_variant("llvm_ad_rgb")
+    from isomitsuba.grid import upload_samples
+    from isomitsuba.volume import Volume, read_volume
+    from isomitsuba.volume.npy import _read_header
+    upload_samples(np.ones(64, np.float32))
+    for path in paths:
+        with open(path, "rb") as f:
+            shape, dtype, offset = _read_header(path, f)
+        times = {"old": [], "now": []}
+        for _ in range(rounds):
+            t = time.perf_counter()
+            with open(path, "rb") as f:
+                f.seek(offset)
+                a = np.fromfile(f, dtype=dtype, count=int(np.prod(shape))).reshape(shape)
+            buffer, _ = upload_samples(Volume(a).data)
+            dr.eval(buffer)
+            times["old"].append(time.perf_counter() - t)
+            del buffer, a
+            t = time.perf_counter()
+            buffer, _ = upload_samples(read_volume(path).data)
+            dr.eval(buffer)
+            times["now"].append(time.perf_counter() - t)
+            del buffer
+            dr.flush_malloc_cache()
+        print(f"{path.name}: " + "; ".join(
+            f"{k} {statistics.median(v) * 1e3:.0f} ms (" + ", ".join(
+                f"{x * 1e3:.0f}" for x in v) + ")" for k, v in times.items()), flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, nargs="+", default=[512])
@@ -111,12 +152,19 @@ def main(argv=None) -> int:
     parser.add_argument("--format", nargs="+", default=["npy", "raw"], choices=WRITERS)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--dir", type=Path, default=Path("/tmp/isomitsuba_bench_load"))
+    parser.add_argument("--upload-ab", action="store_true",
+                        help="time the file -> device part, old route vs now, in process")
     parser.add_argument("--src", type=Path, default=Path(__file__).resolve().parents[1],
                         help="checkout to import isomitsuba from (default: this one)")
     args = parser.parse_args(argv)
     args.dir.mkdir(parents=True, exist_ok=True)
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
+    if args.upload_ab:
+        print(f"load average {' '.join(load)}, {args.rounds} rounds each, interleaved")
+        upload_ab([file_for(args.dir, "npy", n, d) for n in args.n for d in args.dtype],
+                  args.rounds)
+        return 0
     print(f"src {args.src}, load average {' '.join(load)}, {args.rounds} rounds, medians")
     print("| file | stored | load s | build s | peak MiB | peak / sample bytes | "
           "anon after MiB | file-backed after MiB |")

@@ -172,3 +172,25 @@ def test07_volume_scene_keeps_the_stored_type(mi, dr):
     scene = volume_scene(Volume(gyroid_ball(24, np.uint8)), size=(8, 8), spp=1)
     assert type(scene["volume"]["data"]).__name__ == "TensorXu8"
     mi.load_dict(scene)
+
+
+@pytest.mark.slow
+def test08_bench_load_runs(tmp_path):
+    """scripts/bench_load.py end to end at 16^3 (one child per file, a table row each,
+    peaks > 0) and its in-process --upload-ab mode."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_load.py"
+    out = subprocess.run([sys.executable, str(script), "--n", "16", "--rounds", "1",
+                          "--dir", str(tmp_path), "--format", "npy", "raw", "tensor",
+                          "--dtype", "float32"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = [r for r in out.stdout.splitlines() if r.startswith("| ") and "16" in r]
+    assert len(rows) == 3 and all(r.split("|")[2].strip() == "float32" for r in rows)
+    out = subprocess.run([sys.executable, str(script), "--upload-ab", "--n", "16",
+                          "--rounds", "2", "--dir", str(tmp_path), "--dtype", "uint16"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "gyroid_16x16x16_uint16.npy: old" in out.stdout and "now" in out.stdout
