@@ -15,6 +15,15 @@ alone for each ``.npy`` file: the old route (``np.fromfile`` into the heap, ``Vo
 ``upload_samples``, which maps that array) against the current one (``read_volume``:
 the file mapped and scanned, ``upload_samples``: one chunked copy).
 
+``--routes`` measures the candidate routes file -> device buffer for each ``.npy``
+file, each in a child process, each with the Volume's validation (NaN / inf count,
+range) of the samples (time, ``VmHWM``, anonymous and file-backed memory after):
+``copy`` (what ``upload_samples`` does with a memory map: ``dr.empty`` and a
+chunked copy through its numpy view, pages released), ``alias`` (Dr.Jit maps the
+memory map itself: no copy, the buffer is the file's page cache), ``readinto`` (the
+file read with ``readinto`` straight into the ``dr.empty`` buffer's view) and
+``fromfile`` (``np.fromfile`` into the heap, mapped by Dr.Jit: the route before).
+
 ``--src DIR`` imports isomitsuba from another checkout (e.g. ``git archive`` of an
 older revision) for before / after comparisons; ``--rounds`` children per file, the
 median reported. Prints one markdown table row per file on stdout, progress on stderr.
@@ -72,6 +81,58 @@ print(json.dumps({"load": t1 - t0, "build": t2 - t1, "peak": status("VmHWM") - b
 """
 
 # "tensor": the .npy file's samples as a Dr.Jit tensor of their type, passed as data=
+ROUTE_CHILD = r"""
+import gc, json, sys, time
+import numpy as np
+import isomitsuba
+isomitsuba.set_variant("llvm_ad_rgb")
+import drjit as dr, mitsuba as mi
+from isomitsuba.grid import upload_samples
+from isomitsuba.volume import Volume, read_volume
+from isomitsuba.volume.npy import _read_header
+
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+
+route, path = sys.argv[1], sys.argv[2]
+upload_samples(np.ones(64, np.float32))
+with open(path, "rb") as f:
+    shape, dtype, offset = _read_header(path, f)
+n = int(np.prod(shape))
+kind = mi.Float if dtype == np.float32 else mi.UInt32
+words = n * dtype.itemsize // 4
+gc.collect()
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")
+base, anon, file = status("VmRSS"), status("RssAnon"), status("RssFile")
+t = time.perf_counter()
+if route == "copy":
+    buffer, _ = upload_samples(read_volume(path).data)
+elif route == "alias":
+    m = read_volume(path).data.reshape(-1)
+    buffer = kind(m.view(np.float32 if kind is mi.Float else np.uint32))
+elif route == "readinto":
+    read_volume(path)
+    buffer = dr.empty(kind, words)
+    view = buffer.numpy().view(np.uint8)
+    with open(path, "rb", buffering=0) as f:
+        f.seek(offset)
+        done = 0
+        while done < view.size:
+            done += f.readinto(view[done:done + (16 << 20)])
+elif route == "fromfile":
+    with open(path, "rb") as f:
+        f.seek(offset)
+        a = np.fromfile(f, dtype=dtype, count=n)
+    Volume(a.reshape(shape))
+    buffer = kind(a.view(np.float32 if kind is mi.Float else np.uint32))
+dr.eval(buffer)
+print(json.dumps({"time": time.perf_counter() - t, "peak": status("VmHWM") - base,
+                  "anon": status("RssAnon") - anon, "file": status("RssFile") - file}))
+"""
+ROUTES = ("copy", "alias", "readinto", "fromfile")
+
 WRITERS = ("npy", "raw", "nrrd", "nii", "tensor")
 
 
@@ -152,6 +213,8 @@ def main(argv=None) -> int:
     parser.add_argument("--format", nargs="+", default=["npy", "raw"], choices=WRITERS)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--dir", type=Path, default=Path("/tmp/isomitsuba_bench_load"))
+    parser.add_argument("--routes", action="store_true",
+                        help="measure the candidate routes file -> device buffer")
     parser.add_argument("--upload-ab", action="store_true",
                         help="time the file -> device part, old route vs now, in process")
     parser.add_argument("--src", type=Path, default=Path(__file__).resolve().parents[1],
@@ -160,6 +223,26 @@ def main(argv=None) -> int:
     args.dir.mkdir(parents=True, exist_ok=True)
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
+    if args.routes:
+        print(f"load average {' '.join(load)}, {args.rounds} rounds each, medians")
+        print("| file | route | time ms | peak MiB | anon after MiB | file-backed after MiB |")
+        print("|---|---|---|---|---|---|")
+        for path in [file_for(args.dir, "npy", n, d) for n in args.n for d in args.dtype]:
+            rows = {r: [] for r in ROUTES}
+            for _ in range(args.rounds):
+                for route in ROUTES:                   # interleaved
+                    out = subprocess.run([sys.executable, "-c", ROUTE_CHILD, route,
+                                          str(path)], capture_output=True, text=True,
+                                         timeout=900)
+                    if out.returncode:
+                        raise SystemExit(out.stderr)
+                    rows[route].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            for route, rs in rows.items():
+                med = {k: statistics.median(r[k] for r in rs) for k in rs[0]}
+                print(f"| {path.name} | {route} | {med['time'] * 1e3:.0f} | "
+                      f"{med['peak'] / 2**20:.0f} | {med['anon'] / 2**20:.0f} | "
+                      f"{med['file'] / 2**20:.0f} |", flush=True)
+        return 0
     if args.upload_ab:
         print(f"load average {' '.join(load)}, {args.rounds} rounds each, interleaved")
         upload_ab([file_for(args.dir, "npy", n, d) for n in args.n for d in args.dtype],
