@@ -52,9 +52,10 @@ def pow2_scale(magnitude, lo_exp: int, hi_exp: int):
 
 
 def upload(array: np.ndarray):
-    """A flat float32 Dr.Jit buffer of ``array``: a Dr.Jit-owned copy in JIT variants
-    (arrays mapped straight from numpy get scalar gathers), a dynamic array in scalar
-    variants."""
+    """A flat float32 Dr.Jit buffer of ``array`` in JIT variants, a dynamic array in
+    scalar variants. On the LLVM backend a float32 C-contiguous array is mapped, not
+    copied (Dr.Jit keeps it alive; ``dr.copy`` of a mapped array returns the same
+    variable: measured, docs/volumes.md "Memory"); other types are converted once."""
     flat = np.ascontiguousarray(array, dtype=np.float32).ravel()
     if dr.is_jit_v(mi.Float):
         return dr.copy(mi.Float(flat))

@@ -176,8 +176,8 @@ def test07_volume_scene_keeps_the_stored_type(mi, dr):
 
 @pytest.mark.slow
 def test08_bench_load_runs(tmp_path):
-    """scripts/bench_load.py end to end at 16^3 (one child per file, a table row each,
-    peaks > 0) and its in-process --upload-ab mode."""
+    """scripts/bench_load.py end to end at 16^3 (one child per file, a table row each),
+    its in-process --upload-ab mode and its --routes mode (a row per route)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -194,3 +194,9 @@ def test08_bench_load_runs(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "gyroid_16x16x16_uint16.npy: old" in out.stdout and "now" in out.stdout
+    out = subprocess.run([sys.executable, str(script), "--routes", "--n", "16",
+                          "--rounds", "1", "--dir", str(tmp_path), "--dtype", "float32"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert [r.split("|")[2].strip() for r in out.stdout.splitlines()
+            if r.startswith("| gyroid")] == ["copy", "alias", "readinto", "fromfile"]
