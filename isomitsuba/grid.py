@@ -101,7 +101,8 @@ def upload_samples(array: np.ndarray):
     flat = array.reshape(-1)            # a view: the Volume's samples are C-contiguous
     n = flat.size
     # ---- No copy: host memory already laid out as the buffer
-    per_word = 4 // SAMPLE_BYTES[name]
+    packed = name not in ("float32", "float16")
+    per_word = 4 // SAMPLE_BYTES[name] if packed else 1
     mapped = getattr(array, "_mmap", None) is not None
     layout = (flat.dtype == np.dtype(name).newbyteorder("<") and flat.flags.c_contiguous
               and n % per_word == 0 and dr.backend_v(mi.Float) == dr.JitBackend.LLVM)
@@ -111,26 +112,25 @@ def upload_samples(array: np.ndarray):
         if name == "float16":
             return mi.Float16(flat), name
         return mi.UInt32(flat.view("<u4")), name
-    # ---- One copy, chunk by chunk, into a buffer of Dr.Jit's own
-    if name == "float32":
-        buffer = dr.empty(mi.Float, n)
-        view = buffer.numpy()
-    elif name == "float16":
-        buffer = dr.empty(mi.Float16, n)
-        view = buffer.numpy()
-    else:
-        buffer = dr.empty(mi.UInt32, -(-n // per_word))
-        # Sample i in bits [b (i % k), b (i % k + 1)) of word i // k: the little-endian
-        # view of the words as samples (whatever the host's order)
-        view = buffer.numpy().view(np.dtype(name).newbyteorder("<"))
-        view[n:] = flat[-1]             # padding of the last word: the last sample
+    # ---- One copy, chunk by chunk, into a buffer of Dr.Jit's own (on the LLVM backend
+    # its numpy view is the buffer; elsewhere a host array that Dr.Jit then copies over)
+    kind, word = ((mi.UInt32, np.uint32) if packed else
+                  (mi.Float, np.float32) if name == "float32" else (mi.Float16, np.float16))
+    width = -(-n // per_word)
+    llvm = dr.backend_v(mi.Float) == dr.JitBackend.LLVM
+    buffer = dr.empty(kind, width) if llvm else None
+    words = buffer.numpy() if llvm else np.empty(width, word)
+    # Sample i in bits [b (i % k), b (i % k + 1)) of word i // k: the little-endian view
+    # of the words as samples (whatever the host's order)
+    view = words.view(np.dtype(name).newbyteorder("<")) if packed else words
+    view[n:] = flat[-1]                 # padding of the last word: the last sample
     step = max(1, CHUNK_BYTES // max(1, flat.dtype.itemsize))
     with np.errstate(over="ignore"):    # float64 beyond float32's range -> +-inf
         for start in range(0, n, step):
             stop = min(n, start + step)
             view[start:stop] = flat[start:stop]
             release_pages(flat, start, stop)
-    return buffer, name
+    return (buffer if llvm else kind(words)), name
 
 
 def host_samples(values, dtype: str, shape_zyx) -> np.ndarray | None:

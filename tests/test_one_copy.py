@@ -136,7 +136,7 @@ def test06_data_tensors_without_a_host_copy(mi, dr):
     """``data`` tensors of the LLVM backend: the Volume's samples and the grid store's
     buffer are the tensor's memory (no copy), in the tensor's type; two iso-surfaces of
     one tensor share the Volume and the grid store; another tensor, or other options,
-    get their own."""
+    get their own; writing into the tensor afterwards does not reach the shape."""
     from isomitsuba.shape import IsoSurface
     for kind, dtype in ((mi.TensorXf, np.float32), (dr.llvm.ad.TensorXu8, np.uint8),
                         (dr.llvm.ad.TensorXf16, np.float16)):
@@ -151,9 +151,16 @@ def test06_data_tensors_without_a_host_copy(mi, dr):
         d = IsoSurface({"data": t, "iso": 80.5, "spacing": 2})
         assert c.volume is not a.volume and d.volume is not a.volume
         o = mi.Ray3f(mi.Point3f(9.3, 9.6, -5), mi.Vector3f(0, 0, 1))
-        assert dr.all(a.ray_intersect_preliminary(o).t
-                      == IsoSurface(gyroid_ball(20, dtype), iso=80.5)
+        t_hit = a.ray_intersect_preliminary(o).t
+        assert dr.all(t_hit == IsoSurface(gyroid_ball(20, dtype), iso=80.5)
                       .ray_intersect_preliminary(o).t)
+        # An in-place write to the caller's tensor is copied on write: the shape's
+        # samples (and its hits) stay as they were built
+        for k in range(20):
+            t[k, 9, 9] = 0
+        dr.eval(t)
+        assert t.numpy()[5, 9, 9] == 0 and a.volume.data[5, 9, 9] != 0
+        assert dr.all(a.ray_intersect_preliminary(o).t == t_hit)
 
 
 @pytest.mark.usefixtures("variant")
