@@ -134,10 +134,20 @@ def host_array(data) -> np.ndarray:
     """``data`` (a Dr.Jit tensor or array, a numpy array, anything array-like) as a numpy
     array, without a copy where the memory allows: a Dr.Jit tensor of the LLVM backend
     is host memory, and ``.numpy()`` gives a zero-copy view of it (CUDA tensors are
-    copied to the host: the min-max bricks are built on the CPU)."""
-    if type(data).__module__.startswith("drjit") and hasattr(data, "numpy"):
+    copied to the host: the min-max bricks are built on the CPU).
+
+    The view is taken through a second reference to the tensor's Dr.Jit variable, which
+    the view keeps alive: a later in-place write to the caller's tensor (``t[...] = x``,
+    ``dr.scatter``) then copies the variable first (Dr.Jit's copy on write) and leaves
+    these samples, and the shape built from them, as they were."""
+    if not (type(data).__module__.startswith("drjit") and hasattr(data, "numpy")):
+        return np.asarray(data)
+    import drjit as dr
+    array = getattr(data, "array", None)
+    if array is None or dr.backend_v(array) != dr.JitBackend.LLVM:
         return data.numpy()
-    return np.asarray(data)
+    held = type(array)(array)              # the same variable, one more reference
+    return held.numpy().reshape(tuple(data.shape))
 
 
 # Volumes made from ``data`` by load_volume, while any shape holds them: several
