@@ -239,18 +239,19 @@ class BrickedSurface:
         if lanes.size == 0:
             return n, lanes, []
         client = self.session.client
-        [shared] = client.scatter([rays], broadcast=True, hash=False)   # the one broadcast
-        # Each brick is traced where it was built: without the restriction Dask may move
-        # a task to an idle worker, which lacks the brick. A brick being rebuilt (its
-        # worker died) is placed by Dask as it sees fit
-        holders = client.who_has([built for built, _ in self._blocks])
-        futures = []
-        for built, meta in self._blocks:
-            where = sorted(holders.get(built.key, ()))[:1] or None   # one, the same each pass
-            futures.append(client.submit(
-                B.trace_brick, built, meta, shared, self._iso_value, mode, pure=False,
-                retries=1, workers=where, allow_other_workers=False if where else None))
-        try:
+        futures, shared = [], None
+        try:   # the broadcast too: it fails if the bricks' worker died after building
+            [shared] = client.scatter([rays], broadcast=True, hash=False)
+            # Each brick is traced where it was built: without the restriction Dask may
+            # move a task to an idle worker, which lacks the brick. A brick being rebuilt
+            # (its worker died) is placed by Dask as it sees fit
+            holders = client.who_has([built for built, _ in self._blocks])
+            for built, meta in self._blocks:
+                # one worker, the same each pass
+                where = sorted(holders.get(built.key, ()))[:1] or None
+                futures.append(client.submit(
+                    B.trace_brick, built, meta, shared, self._iso_value, mode, pure=False,
+                    retries=1, workers=where, allow_other_workers=False if where else None))
             results = client.gather(futures)
         except Exception as e:
             # Kept on the session too: mi.render wraps what its integrator raises
@@ -259,7 +260,8 @@ class BrickedSurface:
         finally:
             for f in futures:
                 f.release()
-            shared.release()
+            if shared is not None:
+                shared.release()
         return n, lanes, results
 
     def ray_intersect_preliminary(self, ray, prim_index=0, active=True):
@@ -355,7 +357,10 @@ def _cluster_error(e, largest: int):
     float32 bytes of the largest brick)."""
     from distributed import KilledWorker
     from distributed.client import FutureCancelledError
-    if isinstance(e, (KilledWorker, FutureCancelledError)):
+    # A brick is traced on the worker that built it (workers=..., no other allowed): if
+    # that worker died after the build, the scheduler says "No valid workers found"
+    gone = isinstance(e, TimeoutError) and "No valid workers found" in str(e)
+    if gone or isinstance(e, (KilledWorker, FutureCancelledError)):
         return ClusterError(
             f"a worker died while building or tracing a brick (out of memory? the largest "
             f"brick holds "
