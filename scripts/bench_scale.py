@@ -4,31 +4,33 @@ against Mitsuba's ``sdfgrid`` and marching cubes + mesh.
 
 One command::
 
-    .venv/bin/python scripts/bench_scale.py [--sizes 128,256,384,512] \
-        [--dtypes uint8,uint16,float32] [--res 512] [--runs 5] [--out docs/results-scale.md]
+    .venv/bin/python scripts/bench_scale.py [--data gyroid,brain4x]
+        [--sizes 128,256,384,512,768,1024] [--dtypes uint8,uint16,float32]
+        [--peers isosurface,sdfgrid,mesh] [--res 512] [--runs 5] [--resume]
+        [--cache DIR] [--results DIR] [--fraction 0.6] [--memory BYTES]
+        [--out docs/results-scale.md] [--plot docs/results-scale.png]
 
-For every N^3 and sample type, a gyroid clipped to a ball (structured, not noise: a
-surface through the whole ball) is written to a ``.npy`` file; each peer then runs in
-its own fresh process (so that its peak RSS is its own), 512^2 frames, 1 spp, the
-``isodirect`` Phong integrator, one camera looking at the ball:
+For every data set, N, sample type and peer (a *case*), in that order (small N first:
+their measurements feed the memory estimates of the larger ones):
 
-- ``isosurface``: the shape loads the file (``filename=``); "load + build" is the shape
-  construction (read, device buffer, min-max bricks, distances).
-- ``sdfgrid``: ``iso - volume`` as float32 (node-centred on the unit cube, scaled to the
-  grid); "load + build" is the read, the field and the scene load.
-- ``mesh``: scikit-image marching cubes (its time apart), then ``mi.Mesh`` + Embree.
+1. the volume is written once to ``<cache>/data`` (a memory-mapped ``.npy``; the gyroid
+   clipped to a ball, or BrainSmall resampled by a cubic B-spline, N = 512 being
+   BrainSmall upsampled 4x) and reused by later runs;
+2. the case's peak memory is estimated (:func:`isomitsuba.study.scale.estimate`); over
+   ``--fraction`` x the memory available (``MemAvailable``, ``$ISOMITSUBA_MEMORY`` or
+   ``--memory``) it is skipped, with the numbers in its record;
+3. the peer runs in a fresh process (this script with ``--time-case``), watched: a child
+   whose RSS goes past the allowance is killed (the machine is shared), as is one past
+   ``--timeout``;
+4. the outcome is written to ``<results>/<data>_<N>_<type>_<peer>.json``.
 
-Columns: load + build, first frame (compile included), frame (median of ``--runs``
-after the first), iso change: the rebuild (``set_iso``; sdfgrid: a new field and a
-parameter update; mesh: marching cubes and a new scene) and the frame after it (a
-recompile shows there), peak RSS of the process (VmHWM) and RSS before the load. The header prints the CPU
-model, its ISA (AVX-512 / AVX2 / other, from the CPU flags) and the SIMD width Dr.Jit's
-LLVM backend compiles for. On a machine that other work loads, the times scatter: the
-header prints the load average at start and end.
-
-Conventions: volume tensors (Z, Y, X), points (X, Y, Z); grid space puts node (i, j, k)
-at (i, j, k); the world is the grid scaled by 2 / (N - 1) and centred, so every N frames
-the same ball.
+``--resume`` keeps the cases already measured (records with status ``ok``) and runs the
+rest; ``--report-only`` writes the report and the plot from the records without running
+anything. The report (``--out``) holds the command, the machine (CPU model, ISA, Dr.Jit's
+SIMD width, load average at start and end), the tables and the plot (``--plot``:
+frame, iso change, load + build and peak RSS against N, log-log). What the columns mean
+is in the report; the data sets, peers and memory model in
+:mod:`isomitsuba.study.scale`.
 """
 
 from __future__ import annotations
@@ -36,192 +38,217 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
+import shlex
+import shutil
 import sys
-import tempfile
+import time
 from pathlib import Path
 
-import numpy as np
-
-from isomitsuba.study.fields import gyroid_ball
+from isomitsuba.study import scale
+from isomitsuba.study.scale import GIB, Record
 
 REPO = Path(__file__).resolve().parent.parent
-ISO = 100.5                     # the gyroid's zero level (samples quantised to 0 .. 200)
-PEERS = ("isosurface", "sdfgrid", "mesh")
+DISK_RESERVE = 2 * GIB               # a volume is written only if this much disk stays free
 
 
-CHILD = r"""
-import json, sys, time
-import numpy as np
-import isomitsuba
-isomitsuba.set_variant("llvm_ad_rgb")
-import mitsuba as mi, drjit as dr
-
-def status(key):
-    with open("/proc/self/status") as f:
-        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
-
-peer, path, iso, res, runs = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
-rss_before = status("VmRSS")
-t = time.perf_counter()
-n = None
-look = mi.ScalarTransform4f().look_at(origin=[2.2, -3.0, 1.6], target=[0, 0, 0], up=[0, 0, 1])
-scene = {"type": "scene",
-         "integrator": {"type": "isodirect", "shading": "phong"},
-         "sensor": {"type": "perspective", "fov": 30, "to_world": look,
-                    "sampler": {"type": "independent", "sample_count": 1},
-                    "film": {"type": "hdrfilm", "width": res, "height": res,
-                             "rfilter": {"type": "box"}}},
-         "light": {"type": "point", "position": [-2.0, -3.0, 3.0],
-                   "intensity": {"type": "rgb", "value": 30.0}}}
-bsdf = {"type": "diffuse"}
-extra = {}
-if peer == "isosurface":
-    shape = {"type": "isosurface", "filename": path, "iso": iso, "bsdf": bsdf}
-    head = np.load(path, mmap_mode="r")
-    n = head.shape[0]
-    del head
-    s = 2.0 / (n - 1)
-    shape["to_world"] = mi.ScalarTransform4f().translate([-1, -1, -1]).scale(s)
-    scene["shape"] = shape
-    sc = mi.load_dict(scene)
-    iso_shape = [x for x in sc.shapes() if hasattr(x, "isosurface")][0].isosurface
-    def change(v):
-        iso_shape.set_iso(v)
-else:
-    vol = np.load(path)
-    n = vol.shape[0]
-    if peer == "sdfgrid":
-        field = (iso - vol.astype(np.float32)).astype(np.float32)
-        del vol
-        # sdfgrid: node-centred on the unit cube, tensor (Z, Y, X) as here
-        shape = {"type": "sdfgrid", "grid": mi.TensorXf(field[..., None]), "bsdf": bsdf,
-                 "to_world": mi.ScalarTransform4f().translate([-1, -1, -1]).scale(2.0)}
-        scene["shape"] = shape
-        sc = mi.load_dict(scene)
-        params = mi.traverse(sc)
-        key = "shape.grid"
-        def change(v):
-            vol2 = np.load(path)
-            params[key] = mi.TensorXf((v - vol2.astype(np.float32))[..., None])
-            params.update()
-    else:
-        from skimage.measure import marching_cubes
-        t_mc = time.perf_counter()
-        verts, faces, normals, _ = marching_cubes(vol, level=iso)
-        extra["mc_s"] = time.perf_counter() - t_mc
-        s = 2.0 / (n - 1)
-        def mesh_of(verts, faces, normals):
-            from isomitsuba.study.peers import make_mesh
-            w = (verts[:, ::-1] * s - 1).astype(np.float32)
-            return make_mesh(mi, "mc", w, faces.astype(np.uint32),
-                             normals[:, ::-1].astype(np.float32), mi.load_dict(bsdf))
-        scene["shape"] = mesh_of(verts, faces, normals)
-        sc = mi.load_dict(scene)
-        del vol
-        def change(v):
-            vol2 = np.load(path)
-            out = marching_cubes(vol2, level=v)
-            # a new scene: Mitsuba 3.9.1 cannot swap a mesh's topology in place
-            scene["shape"] = mesh_of(out[0], out[1], out[2])
-            globals()["sc"] = mi.load_dict(scene)
-dr.eval(); dr.sync_thread()
-load = time.perf_counter() - t
-
-def frame():
-    t = time.perf_counter()
-    img = mi.render(sc, spp=1, seed=0)
-    dr.eval(img); dr.sync_thread()
-    return time.perf_counter() - t, img
-
-first, img = frame()
-times = sorted(frame()[0] for _ in range(runs))
-med = times[len(times) // 2]
-t = time.perf_counter()
-change(iso - 20.0)
-rebuild = time.perf_counter() - t
-after = frame()[0]
-cover = float(np.mean(np.array(img)[..., 0] > 0))
-print("TIMES " + json.dumps({"load_s": load, "first_s": first, "frame_s": med,
-                             "rebuild_s": rebuild, "after_s": after, "peak_rss": status("VmHWM"),
-                             "rss_before": rss_before, "coverage": cover, **extra}))
-"""
+def default_cache() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(root) / "isomitsuba" / "bench_scale"
 
 
-def machine(dr) -> dict:
-    """CPU model, ISA and SIMD width of this machine and Dr.Jit's LLVM backend."""
-    from isomitsuba.study.report import cpu_isa, cpu_model, simd_width
-    width, source = simd_width(dr)
-    return {"cpu": cpu_model(), "isa": cpu_isa(), "simd_width": width, "simd_source": source,
-            "threads": dr.thread_count(), "load": os.getloadavg()}
-
-
-def run_child(peer, path, args) -> dict:
-    cmd = [sys.executable, "-c", CHILD, peer, str(path), str(ISO), str(args.res),
-           str(args.runs)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
-    for line in proc.stdout.splitlines():
-        if line.startswith("TIMES "):
-            return json.loads(line[6:])
-    return {"error": (proc.stderr.strip().splitlines() or ["no output"])[-1][:160]}
+def csv(kind, allowed=None, cast=str):
+    def parse(text):
+        items = [cast(s.strip()) for s in text.split(",") if s.strip()]
+        if allowed is not None:
+            bad = [s for s in items if s not in allowed]
+            if bad:
+                raise argparse.ArgumentTypeError(
+                    f"unknown {kind} {', '.join(map(str, bad))}; choose from {', '.join(allowed)}")
+        if not items:
+            raise argparse.ArgumentTypeError(f"no {kind} given")
+        return items
+    return parse
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sizes", default="128,256,384,512",
-                   help="N of the N^3 volumes, comma-separated (default: %(default)s)")
-    p.add_argument("--dtypes", default="uint8,uint16,float32",
+    p.add_argument("--data", type=csv("data set", scale.DATASETS), default=list(scale.DATASETS),
+                   help="data sets, comma-separated (default: %(default)s)")
+    p.add_argument("--sizes", type=csv("size", cast=int), default=[128, 256, 384, 512],
+                   help="N, comma-separated (default: 128,256,384,512; the full run adds "
+                        "768,1024)")
+    p.add_argument("--dtypes", type=csv("sample type", scale.DTYPES), default=list(scale.DTYPES),
                    help="sample types, comma-separated (default: %(default)s)")
-    p.add_argument("--peers", default=",".join(PEERS),
+    p.add_argument("--peers", type=csv("peer", scale.PEERS), default=list(scale.PEERS),
                    help="peers, comma-separated (default: %(default)s)")
     p.add_argument("--res", type=int, default=512, help="frame edge (default: 512)")
     p.add_argument("--runs", type=int, default=5, help="timed frames (default: 5)")
-    p.add_argument("--timeout", type=int, default=900, help="seconds per child")
-    p.add_argument("--out", default=None, help="write the table to this markdown file")
-    return p.parse_args(argv)
+    p.add_argument("--timeout", type=int, default=1800, help="seconds per case (default: 1800)")
+    p.add_argument("--cache", type=Path, default=default_cache(),
+                   help="folder of the generated volumes (default: %(default)s)")
+    p.add_argument("--results", type=Path, default=None,
+                   help="folder of the per-case JSON records (default: <cache>/results)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the cases already measured in --results, run the others")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the report and the plot from the records, run nothing")
+    p.add_argument("--fraction", type=float, default=scale.DEFAULT_FRACTION,
+                   help="a case may take this fraction of the memory available "
+                        "(default: %(default)s)")
+    p.add_argument("--memory", type=float, default=None,
+                   help="bytes of memory to count as available (default: $ISOMITSUBA_MEMORY "
+                        "or MemAvailable)")
+    p.add_argument("--out", type=Path, default=None, help="write the report (markdown) here")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="write the plot here (default: --out with .png)")
+    p.add_argument("--time-case", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if not 0 < args.fraction <= 1:
+        p.error(f"--fraction must be in (0, 1], got {args.fraction}")
+    if args.res < 1 or args.runs < 1:
+        p.error("--res and --runs must be positive")
+    bad = [n for n in args.sizes if n < 8]
+    if bad:
+        p.error(f"--sizes: at least 8 nodes per axis, got {', '.join(map(str, bad))}")
+    if args.results is None:
+        args.results = args.cache / "results"
+    if args.plot is None and args.out is not None:
+        args.plot = args.out.with_suffix(".png")
+    return args
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def say(text):
+    print(text, file=sys.stderr, flush=True)
+
+
+def time_case_child(spec_json: str) -> int:
+    """``--time-case``: time one case in this fresh process (``study.scale.time_case``)."""
     import isomitsuba
     isomitsuba.set_variant("llvm_ad_rgb")
     import drjit as dr
-    from isomitsuba.study.report import table
-    info = machine(dr)
-    lines = [f"CPU {info['cpu']}, ISA {info['isa']}, Dr.Jit LLVM SIMD width "
-             f"{info['simd_width']} lanes ({info['simd_source']}), {info['threads']} threads; "
-             f"load average at start {', '.join(f'{x:.2f}' for x in info['load'])}"]
-    print(lines[0], flush=True)
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for n in (int(s) for s in args.sizes.split(",")):
-            for dtype in args.dtypes.split(","):
-                path = Path(tmp) / f"gyroid_{n}_{dtype}.npy"
-                np.save(path, gyroid_ball(n, dtype))
-                for peer in args.peers.split(","):
-                    r = run_child(peer, path, args)
-                    if "error" in r:
-                        row = [f"{n}^3", dtype, peer, "failed: " + r["error"]] + [""] * 7
-                    else:
-                        row = [f"{n}^3", dtype, peer, f"{r['load_s']:.2f}",
-                               f"{r.get('mc_s', float('nan')):.2f}" if "mc_s" in r else "",
-                               f"{r['first_s']:.2f}", f"{r['frame_s'] * 1e3:.1f}",
-                               f"{r['rebuild_s'] * 1e3:.0f}",
-                               f"{r['after_s'] * 1e3:.0f}",
-                               f"{r['peak_rss'] / 2**30:.2f}",
-                               f"{r['rss_before'] / 2**30:.2f}"]
-                    rows.append(row)
-                    print(" | ".join(row), flush=True)
-                path.unlink()
-    lines.append(f"load average at end {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    text = "\n".join(lines) + "\n\n" + table(
-        ["volume", "type", "peer", "load + build (s)", "MC (s)", "first frame (s)",
-         "frame (ms)", "iso change: rebuild (ms)", "frame after it (ms)", "peak RSS (GiB)",
-         "RSS before (GiB)"], rows)
-    print(lines[-1])
-    if args.out:
-        Path(args.out).write_text("# Scale benchmark (`scripts/bench_scale.py`)\n\n"
-                                  + text + "\n")
+    import mitsuba as mi
+
+    from isomitsuba.study.report import log_to_stderr, print_times
+    log_to_stderr(mi)
+    print_times(scale.time_case(mi, dr, json.loads(spec_json)))
+    return 0
+
+
+def run_case(spec: dict, allowed: int, timeout: float) -> tuple[str, str, dict]:
+    """Time one case in a child (this script, ``--time-case``), watched by
+    :func:`isomitsuba.study.scale.run_watched`."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--time-case", json.dumps(spec)]
+    return scale.run_watched(cmd, allowed, timeout, cwd=REPO)
+
+
+def cases(args):
+    for name in args.data:
+        for n in sorted(args.sizes):
+            for dtype in args.dtypes:
+                yield name, n, dtype
+
+
+def measure(args, records: dict) -> list:
+    """Run the cases of ``args`` not already in ``records`` (status ok, with --resume);
+    returns the keys of this run's cases in order."""
+    keys = []
+    for name, n, dtype in cases(args):
+        ds = scale.dataset(name, n, dtype, args.cache)
+        for peer in args.peers:
+            key = scale.case_key(name, n, dtype, peer)
+            keys.append(key)
+            if args.resume and key in records and records[key].status == "ok":
+                say(f"{key}: kept from {scale.record_path(args.results, key)}")
+                continue
+            available, allowed = scale.allowance(args.fraction, args.memory)
+            rec = Record(name, n, dtype, peer, ds.shape, ds.count, ds.itemsize,
+                         available=available, allowance=allowed,
+                         load_start=list(os.getloadavg()),
+                         date=time.strftime("%Y-%m-%d %H:%M:%S %Z"))
+            rec.estimate, rec.estimate_how = scale.estimate(peer, ds, records.values(), 0)
+            if rec.estimate <= allowed:
+                if not Path(ds.path).exists():
+                    Path(ds.path).parent.mkdir(parents=True, exist_ok=True)
+                    free = shutil.disk_usage(Path(ds.path).parent).free
+                    need = ds.count * ds.itemsize + DISK_RESERVE
+                    if free < need:
+                        rec.status = "skipped"
+                        rec.reason = (f"the volume needs {ds.count * ds.itemsize / GIB:.2f} GiB "
+                                      f"of disk, {free / GIB:.1f} GiB free in {args.cache}")
+                if rec.status == "ok":
+                    secs = scale.materialise(ds, say)
+                    if secs:
+                        say(f"  written in {secs:.1f} s")
+                    if peer == "mesh":
+                        import numpy as np
+                        vol = np.load(ds.path, mmap_mode="r")
+                        faces, stride = scale.mesh_faces(vol, ds.iso)
+                        del vol
+                        rec.estimate, rec.estimate_how = scale.estimate(peer, ds, records.values(),
+                                                                        faces)
+                        rec.estimate_how += f" (MC every {stride} samples)"
+            if rec.status == "ok" and rec.estimate > allowed:
+                rec.status = "skipped"
+                rec.reason = (f"estimated peak {rec.estimate / GIB:.2f} GiB "
+                              f"({rec.estimate_how}) > {args.fraction:g} x "
+                              f"{available / GIB:.2f} GiB available")
+            if rec.status == "ok":
+                spec = dict(peer=peer, path=ds.path, iso=ds.iso, iso2=ds.iso2,
+                            to_world=ds.to_world, camera=ds.camera, res=args.res,
+                            runs=args.runs)
+                rec.status, rec.reason, rec.times = run_case(spec, allowed, args.timeout)
+            rec.load_end = list(os.getloadavg())
+            records[key] = rec
+            scale.save_record(args.results, rec)
+            say(f"{key} {ds.label}: {rec.status} {rec.reason}" + (
+                f" frame {rec.times['frame_s'] * 1e3:.1f} ms, iso change "
+                f"{scale.iso_change_s(rec.times) * 1e3:.1f} ms, peak "
+                f"{rec.times['peak_rss'] / GIB:.2f} GiB (estimate {rec.estimate / GIB:.2f}); "
+                f"load {rec.load_end[0]:.2f}" if rec.status == "ok" else
+                f" (estimate {rec.estimate / GIB:.2f} GiB)"))
+    return keys
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
+    if args.time_case is not None:
+        return time_case_child(args.time_case)
+    import isomitsuba
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import drjit as dr
+    import mitsuba as mi
+
+    from isomitsuba.study.report import machine_info
+    info = machine_info(mi, dr)
+    load_start = os.getloadavg()
+    available, _ = scale.allowance(args.fraction, args.memory)
+    say(f"CPU {info['cpu']}, ISA {info['isa']}, Dr.Jit LLVM SIMD width {info['simd_width']}; "
+        f"load average {', '.join(f'{x:.2f}' for x in load_start)}; "
+        f"{available / GIB:.1f} GiB available; cache {args.cache}, records {args.results}")
+    records = scale.load_records(args.results) if (args.resume or args.report_only) else {}
+    if args.report_only:
+        keys = [scale.case_key(name, n, dtype, peer) for name, n, dtype in cases(args)
+                for peer in args.peers]
+    else:
+        keys = measure(args, records)
+    mine = [records[k] for k in keys if k in records]
+    load_end = os.getloadavg()
+    plot_ref = None
+    if args.plot is not None:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        scale.plot(mine, args.plot)
+        base = args.out.parent if args.out is not None else Path.cwd()
+        plot_ref = os.path.relpath(args.plot, base)
+    command = ".venv/bin/python scripts/bench_scale.py " + " ".join(
+        shlex.quote(a) for a in argv)
+    text = scale.report(mine, command=command.strip(), info=info, load_start=load_start,
+                        load_end=load_end, plot=plot_ref, fraction=args.fraction,
+                        available=available)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
     return 0
 
 

@@ -11,4 +11,6 @@ test imports another by file path.
   packet statistics, machine info, child-process timing, doc markers);
 - :mod:`.bench`: the core benchmark (``scripts/bench_core.py``) as measure -> results
   -> report.
+- :mod:`.scale`: the scale benchmark (``scripts/bench_scale.py``): data sets at users'
+  sizes, memory estimates, the watched child per case, records, report and plot.
 """

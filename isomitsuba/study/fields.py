@@ -67,13 +67,18 @@ def ml_to_world(n: int) -> np.ndarray:
     return np.array([[s, 0, 0, -1.0], [0, s, 0, -1.0], [0, 0, s, -1.0], [0, 0, 0, 1.0]])
 
 
-def gyroid_ball(n: int, dtype) -> np.ndarray:
+def gyroid_ball(n: int, dtype, out: np.ndarray | None = None) -> np.ndarray:
     """A gyroid (period 2 pi / 12) clipped to the ball of radius sqrt(0.8) on n^3 nodes
     spanning [-1, 1]^3, (Z, Y, X) in ``dtype``: ``(f + 1.6) * 62.5`` in 0 .. 200, so the
     gyroid's zero level is 100 (rounded to integers for integer types); -1.6 (0) outside
     the ball. Built a slab of 32 planes at a time (no float64 volume): structured data
-    at any size for the scale tests and benchmark."""
-    out = np.empty((n, n, n), dtype)
+    at any size for the scale tests and benchmark. ``out``: an (n, n, n) array of
+    ``dtype`` to fill instead of a new one (e.g. a memory-mapped ``.npy``, so that a
+    volume larger than the memory can be written)."""
+    if out is None:
+        out = np.empty((n, n, n), dtype)
+    elif out.shape != (n, n, n) or out.dtype != np.dtype(dtype):
+        raise ValueError(f"out is {out.shape} {out.dtype}, expected {(n, n, n)} {np.dtype(dtype)}")
     g = np.linspace(-1, 1, n, dtype=np.float32)
     y, x = np.meshgrid(g, g, indexing="ij")
     k = np.float32(12.0)
