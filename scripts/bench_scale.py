@@ -101,6 +101,8 @@ def parse_args(argv=None):
     p.add_argument("--out", type=Path, default=None, help="write the report (markdown) here")
     p.add_argument("--plot", type=Path, default=None,
                    help="write the plot here (default: --out with .png)")
+    p.add_argument("--note", action="append", default=[],
+                   help="a paragraph for the report (repeatable), e.g. the machine's state")
     p.add_argument("--time-case", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if not 0 < args.fraction <= 1:
@@ -176,9 +178,9 @@ def measure(args, records: dict) -> list:
                         rec.reason = (f"the volume needs {ds.count * ds.itemsize / GIB:.2f} GiB "
                                       f"of disk, {free / GIB:.1f} GiB free in {args.cache}")
                 if rec.status == "ok":
-                    secs = scale.materialise(ds, say)
-                    if secs:
-                        say(f"  written in {secs:.1f} s")
+                    rec.write_s = scale.materialise(ds, say)
+                    if rec.write_s:
+                        say(f"  written in {rec.write_s:.1f} s")
                     if peer == "mesh":
                         import numpy as np
                         vol = np.load(ds.path, mmap_mode="r")
@@ -196,7 +198,9 @@ def measure(args, records: dict) -> list:
                 spec = dict(peer=peer, path=ds.path, iso=ds.iso, iso2=ds.iso2,
                             to_world=ds.to_world, camera=ds.camera, res=args.res,
                             runs=args.runs)
+                t0 = time.monotonic()
                 rec.status, rec.reason, rec.times = run_case(spec, allowed, args.timeout)
+                rec.wall_s = time.monotonic() - t0
             rec.load_end = list(os.getloadavg())
             records[key] = rec
             scale.save_record(args.results, rec)
@@ -227,10 +231,15 @@ def main(argv=None) -> int:
         f"load average {', '.join(f'{x:.2f}' for x in load_start)}; "
         f"{available / GIB:.1f} GiB available; cache {args.cache}, records {args.results}")
     records = scale.load_records(args.results) if (args.resume or args.report_only) else {}
+    run_file = args.results / "run.json"          # the machine of the last measuring run
     if args.report_only:
         keys = [scale.case_key(name, n, dtype, peer) for name, n, dtype in cases(args)
                 for peer in args.peers]
+        if run_file.exists():
+            info = json.loads(run_file.read_text())["info"]
     else:
+        args.results.mkdir(parents=True, exist_ok=True)
+        run_file.write_text(json.dumps({"info": info, "argv": argv}, indent=1))
         keys = measure(args, records)
     mine = [records[k] for k in keys if k in records]
     load_end = os.getloadavg()
@@ -240,11 +249,21 @@ def main(argv=None) -> int:
         scale.plot(mine, args.plot)
         base = args.out.parent if args.out is not None else Path.cwd()
         plot_ref = os.path.relpath(args.plot, base)
-    command = ".venv/bin/python scripts/bench_scale.py " + " ".join(
-        shlex.quote(a) for a in argv)
-    text = scale.report(mine, command=command.strip(), info=info, load_start=load_start,
-                        load_end=load_end, plot=plot_ref, fraction=args.fraction,
-                        available=available)
+    shown, skip = [], False                      # the command, notes left out
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--note":
+            shown.append("--note ...")
+            skip = True
+        else:
+            shown.append("--note ..." if a.startswith("--note=") else shlex.quote(a))
+    command = ".venv/bin/python scripts/bench_scale.py " + " ".join(shown)
+    measured_now = not args.report_only
+    text = scale.report(mine, command=command.strip(), info=info,
+                        load_start=load_start if measured_now else None,
+                        load_end=load_end if measured_now else None, plot=plot_ref,
+                        fraction=args.fraction, notes=args.note)
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

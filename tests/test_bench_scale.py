@@ -107,35 +107,72 @@ def test04_gyroid_into_memmap(tmp_path):
 
 def test05_estimates():
     """isosurface: the model (1.25 x samples + acceleration) or the measured line,
-    whichever is larger; sdfgrid: the line through 128^3 and 256^3; mesh: samples, their
-    float32 copy and the predicted faces x the measured bytes per face."""
+    whichever is larger; sdfgrid: the line through 128^3 and 256^3 in samples of the
+    padded cube; mesh: samples, their float32 copy and the line in faces."""
     ds512 = scale.dataset("gyroid", 512, "uint16", "/c")
-    base = scale.DEFAULT_BASE
+    per_sample = 1.25 * 2 + scale.ACCELERATION_PEAK_BYTES_PER_SAMPLE
     est, how = scale.estimate("isosurface", ds512, [])
-    assert est == int(base + ds512.count * (1.25 * 2 + scale.ACCELERATION_PEAK_BYTES_PER_SAMPLE))
+    assert est == int(scale.DEFAULT_BASE + scale.ISO_OVERHEAD + ds512.count * per_sample)
     assert "B/sample" in how
-    # sdfgrid measured at 128^3 and 256^3: 40 B + 0.1 GiB, 0.2 GiB before the load
-    c128, c256 = 128 ** 3, 256 ** 3
-    recs = [measured("sdfgrid", 128, peak=0.2 * GIB + 0.1 * GIB + 40 * c128, before=0.2 * GIB),
-            measured("sdfgrid", 256, peak=0.2 * GIB + 0.1 * GIB + 40 * c256, before=0.2 * GIB)]
-    est, how = scale.estimate("sdfgrid", ds512, recs)
-    # the measured slope (40 B) is under the floor (64 + 2 B): the floor extends the line
-    floor = scale.SDF_BYTES_PER_SAMPLE + 2
-    assert est == pytest.approx(max(0.2 * GIB, base) + 0.1 * GIB + 40 * c256
-                                + floor * (ds512.count - c256), rel=1e-9)
+    # measured: 0.05 GiB fixed + 3 B/sample beyond 0.1 GiB: the model (5 B/sample) wins
+    c256 = 256 ** 3
+    iso = [measured("isosurface", n, peak=0.15 * GIB + 3 * n ** 3) for n in (128, 256)]
+    est, how = scale.estimate("isosurface", ds512, iso)
+    assert est == int(0.1 * GIB + scale.ISO_OVERHEAD + per_sample * ds512.count)
+    assert "B/sample" in how
+    # ... 10 B/sample measured: the line wins
+    iso = [measured("isosurface", n, peak=0.15 * GIB + 10 * n ** 3) for n in (128, 256)]
+    est, how = scale.estimate("isosurface", ds512, iso)
+    assert est == pytest.approx(0.15 * GIB + 10 * ds512.count, rel=1e-9)
     assert "extrapolated from 2" in how
-    steep = [measured("sdfgrid", 128, peak=0.1 * GIB + 100 * c128),
-             measured("sdfgrid", 256, peak=0.1 * GIB + 100 * c256)]
-    est, _ = scale.estimate("sdfgrid", ds512, steep)
-    assert est == pytest.approx(base + 100 * ds512.count, rel=1e-3)
-    # another sample type's records do not count
-    est_u8, how_u8 = scale.estimate("sdfgrid", scale.dataset("gyroid", 512, "uint8", "/c"), steep)
+
+    # sdfgrid measured at 128^3 and 256^3: 0.1 GiB + 40 B/sample, 0.2 GiB before the load
+    c128 = 128 ** 3
+    recs = [measured("sdfgrid", n, peak=0.3 * GIB + 40 * n ** 3, before=0.2 * GIB)
+            for n in (128, 256)]
+    est, how = scale.estimate("sdfgrid", ds512, recs)
+    assert est == pytest.approx(0.3 * GIB + 40 * ds512.count, rel=1e-9)
+    assert "extrapolated from 2" in how
+    # under the floor, the floor extends the line beyond the largest
+    flat = [measured("sdfgrid", n, peak=0.3 * GIB + 1 * n ** 3, before=0.2 * GIB)
+            for n in (128, 256)]
+    est, _ = scale.estimate("sdfgrid", ds512, flat)
+    assert est == pytest.approx(0.3 * GIB + c256 + (scale.SDF_MIN_SLOPE + 2) * (ds512.count - c256),
+                                rel=1e-9)
+    # the brain's grid is padded to a cube: 512 x 512 x 336 counts 512^3
+    brain = scale.dataset("brain4x", 512, "uint16", "/c")
+    est_b, _ = scale.estimate("sdfgrid", brain, recs)
+    assert est_b == pytest.approx(0.3 * GIB + 40 * 512 ** 3, rel=1e-9)
+    # another sample type's records do not count (but their RSS before the load does)
+    est_u8, how_u8 = scale.estimate("sdfgrid", scale.dataset("gyroid", 512, "uint8", "/c"), recs)
     assert "none measured" in how_u8
-    # mesh: 1e6 faces measured at 128^3 took 0.2 GiB beyond the volume and its copy
-    m = measured("mesh", 128, peak=0.1 * GIB + c128 * 6 + 0.2 * GIB, faces=1_000_000)
-    est, how = scale.estimate("mesh", ds512, [m], faces=16_000_000)
-    assert est == pytest.approx(base + ds512.count * 6 + 16 * 0.2 * GIB, rel=1e-6)
-    assert "16000000 faces" in how
+    assert est_u8 == int(0.2 * GIB + (scale.SDF_BYTES_PER_SAMPLE + 1) * ds512.count)
+
+    # mesh: 1e6 and 4e6 faces took 0.2 and 0.8 GiB beyond the volume and its copy
+    mesh = [measured("mesh", 128, peak=0.1 * GIB + c128 * 6 + 0.2 * GIB, faces=1_000_000),
+            measured("mesh", 256, peak=0.1 * GIB + c256 * 6 + 0.8 * GIB, faces=4_000_000)]
+    est, how = scale.estimate("mesh", ds512, mesh, faces=16_000_000)
+    assert est == pytest.approx(0.1 * GIB + ds512.count * 6 + 3.2 * GIB, rel=1e-6)
+    assert "16000000 faces" in how and "extrapolated from 2" in how
+    est, how = scale.estimate("mesh", ds512, [], faces=1000)
+    assert est == int(scale.DEFAULT_BASE + ds512.count * 6 + scale.MESH_BYTES_PER_FACE * 1000)
+    with pytest.raises(ValueError, match="unknown peer"):
+        scale.estimate("octree", ds512, [])
+
+
+def test05b_extrapolate():
+    """Within the measured sizes, the next larger measured value (never below a smaller
+    one); beyond them, the line through the two largest, at least the floor's slope."""
+    pts = [(1.0, 10.0), (2.0, 30.0), (3.0, 35.0)]
+    f = scale._extrapolate
+    assert f([], 5.0, 1.0) is None
+    assert f(pts, 0.5, 1.0) == 10.0 and f(pts, 1.5, 1.0) == 30.0 and f(pts, 3.0, 1.0) == 35.0
+    assert f(pts, 5.0, 1.0) == 35.0 + 5.0 * 2          # slope of the last two: 5
+    assert f(pts, 5.0, 8.0) == 35.0 + 8.0 * 2          # the floor
+    assert f([(2.0, 4.0)], 4.0, 3.0) == 10.0
+    assert f([(2.0, 4.0)], 4.0, 3.0, 5.0) == 14.0      # one point: its own slope
+    assert f(pts, 5.0, 1.0, 50.0) == 35.0 + 5.0 * 2    # ... not with two
+    assert f([(1.0, 50.0), (2.0, 20.0)], 1.5, 0.0) == 50.0   # noise: never below the smaller
 
 
 def test06_allowance_and_skip(monkeypatch):
@@ -175,15 +212,16 @@ def test08_report_and_plot(tmp_path):
             measured("mesh", 128, peak=0.3 * GIB, mc_s=0.2, faces=10),
             measured("isosurface", 128, data="brain4x", dtype="float32", peak=0.2 * GIB)]
     skip = Record("gyroid", 1024, "uint16", "sdfgrid", (1024,) * 3, 1024 ** 3, 2,
-                  status="skipped", reason="estimated peak 70 GiB > 0.6 x 20 GiB available",
+                  available=20 * GIB, load_start=[3.0, 2.0, 1.0], status="skipped", reason="estimated peak 70 GiB > 0.6 x 20 GiB available",
                   estimate=70 * GIB)
     info = dict(date="today", host="h", nproc="2", cpu="CPU X", isa="AVX2",
                 simd_width="8 lanes (jit_llvm_vector_width())", drjit_threads=2)
     text = scale.report(recs + [skip], command="bench --sizes 128", info=info,
                         load_start=(1.0, 1.0, 1.0), load_end=(2.0, 2.0, 2.0),
-                        plot="results-scale.png", fraction=0.6, available=20 * GIB)
+                        plot="results-scale.png", fraction=0.6)
     for part in ("    bench --sizes 128", "CPU X, ISA AVX2", "8 lanes", "load average at start 1.00",
-                 "at end 2.00", "## `gyroid`", "## `brain4x`", "## Not measured",
+                 "at end 2.00", "as the cases started: 3.00 .. 3.00",
+                 "20.0 .. 20.0 GiB", "## `gyroid`", "## `brain4x`", "## Not measured",
                  "![frame, iso change", "(results-scale.png)", "estimated peak 70 GiB"):
         assert part in text, part
     gyroid_rows = [line for line in text.split("## `brain4x`")[0].splitlines()
@@ -241,11 +279,12 @@ def test10_bench_scale_tiny(tmp_path):
         after = [json.loads(p.read_text())["times"]["coverage_after"]
                  for p in (cache / "results").glob(f"{data}_16_*.json")]
         assert len(after) == 6 and min(after) > 0.05 and max(after) - min(after) < 0.05, after
-    records = sorted(p.name for p in (cache / "results").glob("*.json"))
-    assert len(records) == 12 and "brain4x_16_uint8_mesh.json" in records
-    mtimes = {p: p.stat().st_mtime_ns for p in (cache / "results").glob("*.json")}
+    cases = [p for p in (cache / "results").glob("*.json") if p.name != "run.json"]
+    assert len(cases) == 12 and cache / "results" / "brain4x_16_uint8_mesh.json" in cases
+    assert "isa" in json.loads((cache / "results" / "run.json").read_text())["info"]
+    mtimes = {p: p.stat().st_mtime_ns for p in cases}
 
-    proc = subprocess.run(common + ["--sizes", "16,24", "--resume", "--memory", str(0.2 * GIB)],
+    proc = subprocess.run(common + ["--sizes", "16,24", "--resume", "--memory", str(0.1 * GIB)],
                           capture_output=True, text=True, timeout=200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert all(p.stat().st_mtime_ns == t for p, t in mtimes.items())      # kept, not rerun

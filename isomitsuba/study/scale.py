@@ -64,10 +64,13 @@ DATA_VERSION = 1
 # ---- memory model (bytes); the estimates are the larger of these models and the
 # extrapolation of the cases measured so far
 DEFAULT_BASE = int(0.35 * GIB)       # a child before the load: Python, Mitsuba, Dr.Jit, frames
-SDF_BYTES_PER_SAMPLE = 64            # sdfgrid: 4 B float32 field and its copies, Mitsuba's
-                                     # own buffers; measured ~61 at 256^3 (docs/results-scale.md)
-MESH_BYTES_PER_FACE = 300            # mesh: vertices, faces, normals, Mitsuba's copies, Embree's
-                                     # BVH, twice (the old and the new mesh of the iso change)
+SDF_BYTES_PER_SAMPLE = 64            # sdfgrid before any is measured: the float32 field and
+                                     # its copies, Mitsuba's own buffers (~52 measured)
+SDF_MIN_SLOPE = 16                   # ... and at least this per sample beyond the measured
+MESH_BYTES_PER_FACE = 300            # mesh before any is measured: vertices, faces, Mitsuba's
+                                     # copies, Embree's BVH, the old and the new mesh
+MESH_MIN_SLOPE = 64                  # ... and at least this per face beyond the measured
+ISO_OVERHEAD = int(0.05 * GIB)       # isosurface beyond the samples: kernels, frames (~0.03)
 DEFAULT_FRACTION = 0.6               # a case may take this fraction of the memory available
 
 
@@ -213,6 +216,8 @@ class Record:
     load_start: list = field(default_factory=list)
     load_end: list = field(default_factory=list)
     date: str = ""
+    wall_s: float = 0.0               # the child's wall time (a case's cost in a run)
+    write_s: float = 0.0              # writing its volume (0: cached)
     times: dict = field(default_factory=dict)
 
     @property
@@ -266,21 +271,28 @@ def _excess(r: Record) -> int:
 
 def _base(measured) -> int:
     """A child's RSS before the load: the largest measured, else :data:`DEFAULT_BASE`."""
-    return max([int(r.times["rss_before"]) for r in measured] + [DEFAULT_BASE])
+    return max([int(r.times["rss_before"]) for r in measured], default=DEFAULT_BASE)
 
 
-def _extrapolate(points, x: float, slope_floor: float) -> float | None:
-    """``y`` at ``x`` from measured ``(x, y)`` points: the line through the two largest
-    ``x`` (its slope at least ``slope_floor``); from one point, that point plus
-    ``slope_floor`` per unit; None without points."""
+def _extrapolate(points, x: float, slope_floor: float,
+                 one_point_slope: float | None = None) -> float | None:
+    """``y`` at ``x`` from measured ``(x, y)`` points (memory grows with size): at or
+    below the largest measured ``x``, the ``y`` of the smallest measured ``x`` at or above
+    it (an upper bound); beyond, the line through the two largest ``x``, its slope at
+    least ``slope_floor`` (from one point: that point + ``one_point_slope``, by default
+    ``slope_floor``, per unit); None without points."""
     pts = sorted(set(points))
     if not pts:
         return None
-    if len(pts) == 1 or pts[-1][0] == pts[-2][0]:
-        x1, y1 = pts[-1]
-        return y1 + slope_floor * max(0.0, x - x1)
-    (x0, y0), (x1, y1) = pts[-2], pts[-1]
-    slope = max(slope_floor, (y1 - y0) / (x1 - x0))
+    above = [y for xi, y in pts if xi >= x]
+    if above:
+        return max(above[0], max(y for xi, y in pts if xi <= x) if pts[0][0] <= x else 0)
+    x1, y1 = pts[-1]
+    slope = slope_floor if one_point_slope is None else max(slope_floor, one_point_slope)
+    lower = [(xi, y) for xi, y in pts if xi < x1]
+    if lower:
+        x0, y0 = lower[-1]
+        slope = max(slope_floor, (y1 - y0) / (x1 - x0))
     return y1 + slope * (x - x1)
 
 
@@ -309,14 +321,21 @@ def estimate(peer: str, ds: Dataset, records, faces: int | None = None) -> tuple
 
     - ``isosurface``: the samples x 1.25 (the bound of issue 12: one copy, and a
       quarter for what the loader holds while it uploads) + the acceleration structures'
-      peak (:data:`.volume.ACCELERATION_PEAK_BYTES_PER_SAMPLE`), or the line through the
+      peak (:data:`.volume.ACCELERATION_PEAK_BYTES_PER_SAMPLE`) + :data:`ISO_OVERHEAD`,
+      or the line through the
       two largest measured cases of the same sample type, whichever is larger;
     - ``sdfgrid``: the line through the two largest measured cases of the same sample
       type in samples of the padded cube (:func:`cube_count`; measure 128^3 and 256^3
-      first), at least :data:`SDF_BYTES_PER_SAMPLE` + the sample size per sample from
-      the largest;
-    - ``mesh``: the samples as read + their float32 copy (scikit-image) + ``faces`` x the
-      largest bytes per face measured so far (:data:`MESH_BYTES_PER_FACE` without one).
+      first), at least :data:`SDF_MIN_SLOPE` + the sample size per sample beyond the
+      largest; :data:`SDF_BYTES_PER_SAMPLE` + the sample size per sample from one
+      measured case or none;
+    - ``mesh``: the samples as read + their float32 copy (scikit-image) + the line in
+      faces through the two largest measured cases of the same sample type (of the same
+      data set where there are), at least :data:`MESH_MIN_SLOPE` per face beyond;
+      :data:`MESH_BYTES_PER_FACE` per face from one measured case or none.
+
+    The base is the largest RSS before the load measured (:data:`DEFAULT_BASE` without
+    one); the lines are drawn in bytes beyond it.
     """
     ok = [r for r in records if r.status == "ok" and r.peer == peer and r.times]
     same = [r for r in ok if r.dtype == ds.dtype]
@@ -324,7 +343,7 @@ def estimate(peer: str, ds: Dataset, records, faces: int | None = None) -> tuple
     volume_bytes = ds.count * ds.itemsize
     if peer == "isosurface":
         per_sample = 1.25 * ds.itemsize + ACCELERATION_PEAK_BYTES_PER_SAMPLE
-        model = per_sample * ds.count
+        model = ISO_OVERHEAD + per_sample * ds.count
         fit = _extrapolate([(r.count, _excess(r)) for r in same], ds.count, per_sample)
         how = f"{per_sample:g} B/sample"
         if fit is not None and fit > model:
@@ -332,23 +351,28 @@ def estimate(peer: str, ds: Dataset, records, faces: int | None = None) -> tuple
         return int(base + model), how
     if peer == "sdfgrid":
         # in samples of the cube the grid is padded to (see _sdf_layout)
-        per_sample = SDF_BYTES_PER_SAMPLE + ds.itemsize
         fit = _extrapolate([(cube_count(r.shape), _excess(r)) for r in same],
-                           cube_count(ds.shape), per_sample)
+                           cube_count(ds.shape), SDF_MIN_SLOPE + ds.itemsize,
+                           SDF_BYTES_PER_SAMPLE + ds.itemsize)
         if fit is None:
+            per_sample = SDF_BYTES_PER_SAMPLE + ds.itemsize
             return (int(base + per_sample * cube_count(ds.shape)),
                     f"{per_sample} B/sample of the padded cube (none measured)")
         return int(base + fit), f"extrapolated from {len(same)} measured"
     if peer == "mesh":
-        copy = 0 if ds.dtype == "float32" else 4 * ds.count
-        per_face = [(_excess(r) - r.count * r.itemsize - (0 if r.dtype == "float32" else
-                                                          4 * r.count)) / r.times["faces"]
-                    for r in ok if r.times.get("faces")]
-        bpf = max(per_face) if per_face else MESH_BYTES_PER_FACE
-        bpf = max(bpf, 64.0)
-        faces = 0 if faces is None else faces
-        return (int(base + volume_bytes + copy + bpf * faces),
-                f"{faces} faces x {bpf:.0f} B" + ("" if per_face else " (none measured)"))
+        def volume_part(count, dtype):        # the samples as read and their float32 copy
+            return count * np.dtype(dtype).itemsize + (0 if dtype == "float32" else 4 * count)
+        faces = 0 if faces is None else int(faces)
+        near = [r for r in same if r.data == ds.name and r.times.get("faces")] or \
+               [r for r in same if r.times.get("faces")]
+        fit = _extrapolate([(r.times["faces"], _excess(r) - volume_part(r.count, r.dtype))
+                            for r in near], faces, MESH_MIN_SLOPE, MESH_BYTES_PER_FACE)
+        if fit is None:
+            fit, how = MESH_BYTES_PER_FACE * faces, f"{MESH_BYTES_PER_FACE} B/face (none measured)"
+        else:
+            how = f"extrapolated from {len(near)} measured"
+        return (int(base + volume_part(ds.count, ds.dtype) + max(0.0, fit)),
+                f"{faces} faces, {how}")
     raise ValueError(f"unknown peer {peer!r}; choose from {', '.join(PEERS)}")
 
 
@@ -599,9 +623,24 @@ DATA_TEXT = {
 }
 
 
+def _load_range(recs) -> str:
+    loads = [r.load_start[0] for r in recs if r.load_start]
+    if not loads:
+        return "none recorded"
+    dates = sorted(r.date for r in recs if r.date)
+    return (f"{min(loads):.2f} .. {max(loads):.2f}, median {float(np.median(loads)):.2f}, "
+            f"from {dates[0]} to {dates[-1]}" if dates else f"{min(loads):.2f} .. {max(loads):.2f}")
+
+
+def _available_range(recs) -> str:
+    avail = [r.available / GIB for r in recs if r.available]
+    return f"{min(avail):.1f} .. {max(avail):.1f} GiB" if avail else "none recorded"
+
+
 def report(records, *, command: str, info: dict, load_start, load_end, plot: str | None,
-           fraction: float, available: int, notes=()) -> str:
-    """The markdown of ``docs/results-scale.md`` from the case records."""
+           fraction: float, notes=()) -> str:
+    """The markdown of ``docs/results-scale.md`` from the case records; ``load_start``,
+    ``load_end``: the load averages of the measuring run (None: a report from records)."""
     from .report import table
     recs = sorted(records, key=_order)
     out = ["# Scale benchmark (`scripts/bench_scale.py`)", "",
@@ -612,10 +651,13 @@ def report(records, *, command: str, info: dict, load_start, load_end, plot: str
            f"{info.get('simd_width', '')}, {info.get('drjit_threads', '')} Dr.Jit threads",
            f"- Python {info.get('python', '')}, Mitsuba {info.get('mitsuba', '')}, Dr.Jit "
            f"{info.get('drjit', '')}, {info.get('llvm', '')}",
-           f"- load average at start {', '.join(f'{x:.2f}' for x in load_start)}, at end "
-           f"{', '.join(f'{x:.2f}' for x in load_end)} (each case's own is in its record)",
-           f"- memory available at start {available / GIB:.1f} GiB; a case runs when its "
-           f"estimated peak is at most {fraction:g} x the memory available when it starts",
+           (f"- load average at start {', '.join(f'{x:.2f}' for x in load_start)}, at end "
+            f"{', '.join(f'{x:.2f}' for x in load_end)}; " if load_start else "- ")
+           + f"1-minute load average as the cases started: {_load_range(recs)} (each case's "
+           f"own is in its record)",
+           f"- memory available as the cases started: {_available_range(recs)}; a case runs "
+           f"when its estimated peak is at most {fraction:g} x the memory available when it "
+           f"starts",
            "", "## Method", "",
            "Each peer of each case runs in a fresh process (its peak RSS is its own: VmHWM; "
            "\"RSS before\" is the process with Mitsuba loaded): 1 spp `isodirect` Phong "
@@ -686,10 +728,19 @@ def plot(records, path) -> None:
             ax.set_yscale("log")
             ax.set_xlabel("N")
             ax.set_ylabel(label)
+            ax.yaxis.set_major_locator(matplotlib.ticker.LogLocator(10, subs=(1.0, 2.0, 5.0)))
+            ax.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda y, _: f"{y:g}"))
+            ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.grid(True, which="both", alpha=0.3)
             if i == 0:
                 ax.set_title(name)
-                ax.legend(fontsize=7)
-    fig.tight_layout()
+    handles = {}
+    for ax in fig.axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    if handles:
+        fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=3,
+                   fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     fig.savefig(path, dpi=90)
     plt.close(fig)
