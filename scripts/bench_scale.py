@@ -26,7 +26,8 @@ their measurements feed the memory estimates of the larger ones):
 
 ``--resume`` keeps the cases already measured (records with status ``ok``) and runs the
 rest; ``--report-only`` writes the report and the plot from the records without running
-anything. The report (``--out``) holds the command, the machine (CPU model, ISA, Dr.Jit's
+anything; ``--plan`` prints what a run would do with the records there (each case's
+memory estimate, whether it fits, its time scaled from the measured cases). The report (``--out``) holds the command, the machine (CPU model, ISA, Dr.Jit's
 SIMD width, load average at start and end), the tables and the plot (``--plot``:
 frame, iso change, load + build and peak RSS against N, log-log). What the columns mean
 is in the report; the data sets, peers and memory model in
@@ -92,6 +93,9 @@ def parse_args(argv=None):
                    help="keep the cases already measured in --results, run the others")
     p.add_argument("--report-only", action="store_true",
                    help="write the report and the plot from the records, run nothing")
+    p.add_argument("--plan", action="store_true",
+                   help="print each case's memory estimate, whether it would run and its "
+                        "predicted time from the records in --results; run nothing")
     p.add_argument("--fraction", type=float, default=scale.DEFAULT_FRACTION,
                    help="a case may take this fraction of the memory available "
                         "(default: %(default)s)")
@@ -150,6 +154,39 @@ def cases(args):
                 yield name, n, dtype
 
 
+def plan(args, records: dict) -> int:
+    """``--plan``: each case's estimate and whether it would run now, its predicted time
+    (from the records), and the disk the volumes would take; runs and writes nothing."""
+    import numpy as np
+    total, disk, written = 0.0, 0, set()
+    for name, n, dtype in cases(args):
+        ds = scale.dataset(name, n, dtype, args.cache)
+        for peer in args.peers:
+            key = scale.case_key(name, n, dtype, peer)
+            if args.resume and key in records and records[key].status == "ok":
+                print(f"{key:34s} kept")
+                continue
+            available, allowed = scale.allowance(args.fraction, args.memory)
+            faces = None
+            if peer == "mesh":
+                faces = (scale.mesh_faces(np.load(ds.path, mmap_mode="r"), ds.iso)[0]
+                         if Path(ds.path).exists() else scale.predicted_faces(records.values(), ds))
+            est, how = scale.estimate(peer, ds, records.values(), faces)
+            runs = est <= allowed
+            wall = scale.predicted_wall(records.values(), ds, peer) if runs else 0.0
+            if runs and not Path(ds.path).exists() and ds.path not in written:
+                written.add(ds.path)
+                disk += ds.count * ds.itemsize
+            total += wall or 0.0
+            print(f"{key:34s} {'runs' if runs else 'SKIPPED':7s} estimate {est / GIB:6.2f} GiB "
+                  f"of {allowed / GIB:.2f} ({how}); time "
+                  + (f"~{wall:.0f} s" if wall else "unknown" if runs else "-"))
+    print(f"predicted: ~{total / 60:.0f} min of timed cases (cases without a measured "
+          f"neighbour not counted) + writing {disk / GIB:.1f} GiB of new volumes to "
+          f"{args.cache / 'data'}")
+    return 0
+
+
 def measure(args, records: dict) -> list:
     """Run the cases of ``args`` not already in ``records`` (status ok, with --resume);
     returns the keys of this run's cases in order."""
@@ -169,14 +206,14 @@ def measure(args, records: dict) -> list:
                          date=time.strftime("%Y-%m-%d %H:%M:%S %Z"))
             rec.estimate, rec.estimate_how = scale.estimate(peer, ds, records.values(), 0)
             if rec.estimate <= allowed:
-                if not Path(ds.path).exists():
+                pending = scale.pending_bytes(ds)
+                if pending:
                     Path(ds.path).parent.mkdir(parents=True, exist_ok=True)
                     free = shutil.disk_usage(Path(ds.path).parent).free
-                    need = ds.count * ds.itemsize + DISK_RESERVE
-                    if free < need:
+                    if free < pending + DISK_RESERVE:
                         rec.status = "skipped"
-                        rec.reason = (f"the volume needs {ds.count * ds.itemsize / GIB:.2f} GiB "
-                                      f"of disk, {free / GIB:.1f} GiB free in {args.cache}")
+                        rec.reason = (f"the volume needs {pending / GIB:.2f} GiB of disk, "
+                                      f"{free / GIB:.1f} GiB free in {args.cache}")
                 if rec.status == "ok":
                     rec.write_s = scale.materialise(ds, say)
                     if rec.write_s:
@@ -230,7 +267,10 @@ def main(argv=None) -> int:
     say(f"CPU {info['cpu']}, ISA {info['isa']}, Dr.Jit LLVM SIMD width {info['simd_width']}; "
         f"load average {', '.join(f'{x:.2f}' for x in load_start)}; "
         f"{available / GIB:.1f} GiB available; cache {args.cache}, records {args.results}")
-    records = scale.load_records(args.results) if (args.resume or args.report_only) else {}
+    records = (scale.load_records(args.results)
+               if (args.resume or args.report_only or args.plan) else {})
+    if args.plan:
+        return plan(args, records)
     run_file = args.results / "run.json"          # the machine of the last measuring run
     if args.report_only:
         keys = [scale.case_key(name, n, dtype, peer) for name, n, dtype in cases(args)

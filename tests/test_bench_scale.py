@@ -60,12 +60,16 @@ def test01_placement():
 
 def test02_brain_volumes(tmp_path, brain):
     """At N = 128 the cubic B-spline interpolates BrainSmall at its own nodes: the uint8
-    volume is BrainSmall itself; uint16 is the float32 volume x 257, rounded; a second
-    materialise finds the cached file and writes nothing; no partial file is left."""
+    volume is BrainSmall itself; uint16 is the float32 volume x 257, rounded; the three
+    types are written by one materialise, a second one finds the cached files and writes
+    nothing; no partial file is left."""
     vols = {}
+    first = scale.dataset("brain4x", 128, "uint16", tmp_path)
+    assert scale.pending_bytes(first) == 128 * 128 * 84 * (1 + 2 + 4)
+    assert scale.materialise(first) > 0                 # one resampling, three types
     for dtype in scale.DTYPES:
         ds = scale.dataset("brain4x", 128, dtype, tmp_path)
-        assert scale.materialise(ds) > 0
+        assert scale.pending_bytes(ds) == 0
         vols[dtype] = np.load(ds.path)
         assert vols[dtype].dtype == np.dtype(dtype) and vols[dtype].shape == ds.shape
         mtime = Path(ds.path).stat().st_mtime_ns
@@ -300,3 +304,14 @@ def test10_bench_scale_tiny(tmp_path):
     rec = json.loads((cache / "results" / "gyroid_24_float32_sdfgrid.json").read_text())
     assert rec["status"] == "skipped" and rec["estimate"] > rec["allowance"]
     assert not (cache / "data" / "gyroid_24_float32_v1.npy").exists()    # nothing written
+
+    # --plan: what a run would do, from the records; runs and writes nothing
+    proc = subprocess.run(common + ["--sizes", "16,24,32", "--resume", "--plan"],
+                          capture_output=True, text=True, timeout=200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    assert sum(line.split()[1] == "kept" for line in lines[:-1]) == 12
+    runs = [line for line in lines if line.split()[1:2] == ["runs"]]
+    assert len(runs) == 24 and all("time ~" in line for line in runs), proc.stdout
+    assert lines[-1].startswith("predicted: ~") and "GiB of new volumes" in lines[-1]
+    assert not (cache / "data" / "gyroid_32_uint8_v1.npy").exists()

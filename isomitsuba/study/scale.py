@@ -157,37 +157,67 @@ def _brain_slab(coeffs, shape, z0: int, z1: int) -> np.ndarray:
     return np.clip(out, 0.0, 255.0, out=out)
 
 
+def _written_together(ds: Dataset) -> list:
+    """The volumes :func:`materialise` writes for ``ds``: the brain's three sample types
+    come from one resampling (the spline is the slow part), so every missing one is
+    written at once; a gyroid is written alone."""
+    if Path(ds.path).exists():
+        return []
+    if ds.name != "brain4x":
+        return [ds]
+    cache = Path(ds.path).parent.parent
+    others = [dataset(ds.name, ds.n, t, cache) for t in DTYPES if t != ds.dtype]
+    return [ds] + [d for d in others if not Path(d.path).exists()]
+
+
+def pending_bytes(ds: Dataset) -> int:
+    """Bytes of disk :func:`materialise` would write for ``ds`` (0: cached)."""
+    return sum(d.count * d.itemsize for d in _written_together(ds))
+
+
 def materialise(ds: Dataset, progress=lambda s: None) -> float:
-    """Write the volume of ``ds`` to ``ds.path`` unless it is there; returns the seconds
-    spent (0 for a cached file). Written a slab at a time into a memory-mapped ``.npy``
-    under a temporary name, renamed when complete: an interrupted run leaves no partial
-    volume behind."""
-    path = Path(ds.path)
-    if path.exists():
+    """Write the volume of ``ds`` to ``ds.path`` unless it is there (the brain: with its
+    other missing sample types, :func:`_written_together`); returns the seconds spent (0
+    for a cached file). Written a slab at a time into memory-mapped ``.npy`` files under
+    temporary names, renamed when complete: an interrupted run leaves no partial volume
+    behind."""
+    todo = _written_together(ds)
+    if not todo:
         return 0.0
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.part")
     t0 = time.perf_counter()
-    progress(f"  writing {ds.name} {ds.label} {ds.dtype} to {path} "
-             f"({ds.count * ds.itemsize / GIB:.2f} GiB)")
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=ds.dtype, shape=ds.shape)
+    tmps, outs = [], []
     try:
+        for d in todo:
+            path = Path(d.path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmps.append(path.with_name(path.name + f".{os.getpid()}.part"))
+            progress(f"  writing {d.name} {d.label} {d.dtype} to {path} "
+                     f"({d.count * d.itemsize / GIB:.2f} GiB)")
+            outs.append(np.lib.format.open_memmap(tmps[-1], mode="w+", dtype=d.dtype,
+                                                  shape=d.shape))
         if ds.name == "gyroid":
             from .fields import gyroid_ball
-            gyroid_ball(ds.n, ds.dtype, out=out)
+            gyroid_ball(ds.n, ds.dtype, out=outs[0])
         else:
             coeffs = _brain_coefficients()
             for z0 in range(0, ds.shape[0], 16):
                 z1 = min(ds.shape[0], z0 + 16)
                 v = _brain_slab(coeffs, ds.shape, z0, z1)
-                if ds.dtype == "uint16":
-                    v *= UINT16_SCALE
-                out[z0:z1] = v if ds.dtype == "float32" else np.round(v)
-        out.flush()
-        del out
-        tmp.rename(path)
+                for d, out in zip(todo, outs):
+                    if d.dtype == "float32":
+                        out[z0:z1] = v
+                    elif d.dtype == "uint16":
+                        out[z0:z1] = np.round(v * UINT16_SCALE)
+                    else:
+                        out[z0:z1] = np.round(v)
+        for d, out, tmp in zip(todo, outs, tmps):
+            out.flush()
+            tmp.rename(d.path)
+        outs.clear()
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        outs.clear()
+        for tmp in tmps:
+            tmp.unlink(missing_ok=True)
         raise
     return time.perf_counter() - t0
 
@@ -307,6 +337,29 @@ def mesh_faces(volume: np.ndarray, iso: float, limit: int = 128) -> tuple[int, i
         return 0, stride
     _, faces, _, _ = marching_cubes(sub, level=iso)
     return int(len(faces)) * stride * stride, stride
+
+
+def predicted_faces(records, ds: Dataset) -> int | None:
+    """Marching-cubes faces of ``ds`` from the largest measured mesh of the same data set
+    (faces grow as the surface: N^2); None without one. For plans, before the volume is
+    written (:func:`mesh_faces` counts them on the volume itself)."""
+    near = [r for r in records if r.status == "ok" and r.peer == "mesh" and r.data == ds.name
+            and r.times.get("faces")]
+    if not near:
+        return None
+    r = max(near, key=lambda r: r.n)
+    return int(r.times["faces"] * (ds.n / r.n) ** 2)
+
+
+def predicted_wall(records, ds: Dataset, peer: str) -> float | None:
+    """Seconds the case would take: the largest measured case of the same data set, peer
+    and sample type, scaled by the samples (an upper bound where frames dominate)."""
+    near = [r for r in records if r.status == "ok" and (r.data, r.peer, r.dtype)
+            == (ds.name, peer, ds.dtype) and r.wall_s]
+    if not near:
+        return None
+    r = max(near, key=lambda r: r.count)
+    return r.wall_s * max(1.0, ds.count / r.count)
 
 
 def cube_count(shape) -> int:
@@ -664,10 +717,15 @@ def report(records, *, command: str, info: dict, load_start, load_end, plot: str
            "frames, one camera, the same screen coverage at every N. *load + build*: the "
            "scene load from the `.npy` file (`isosurface`: `filename=`, the shape reads, "
            "uploads and builds its acceleration; `sdfgrid`: the read, `iso - volume` as "
-           "float32, the scene; mesh: the read, marching cubes (*MC*, also apart), "
-           "`mi.Mesh` and Embree). *frame*: median of the timed frames after the first. "
+           "float32 (the brain permuted to sdfgrid's axes and padded with air to N^3: "
+           "Mitsuba 3.9.1's sdfgrid renders next to nothing of a grid that is not a cube), "
+           "the scene; mesh: the read, marching cubes (*MC*, also apart), "
+           "`mi.Mesh` with face normals and Embree). *first frame*: the process's first, its kernels compiled or "
+           "loaded from Dr.Jit's disk cache (warm after the first case of a peer). "
+           "*frame*: median of the timed frames after the first. "
            "*iso change*: the rebuild (`set_iso`; `sdfgrid`: a new field and a parameter "
-           "update; mesh: marching cubes and a new scene) + the frame after it - a frame "
+           "update; mesh: marching cubes, the new vertices and faces uploaded into the mesh, "
+           "`params.update()`, as bench_core) + the frame after it - a frame "
            "(never below the rebuild); *compiled*: JIT kernels compiled during the change "
            "and that frame. *estimate*: the predicted peak (`study.scale.estimate`).", ""]
     for name in DATASETS:
