@@ -473,23 +473,29 @@ def run_watched(cmd, allowed: int, timeout: float, cwd=None) -> tuple[str, str, 
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=cwd)
     t0, peak, why = time.monotonic(), 0, None
-    while True:
-        try:
-            out, err = proc.communicate(timeout=0.1)
-            break
-        except subprocess.TimeoutExpired:
-            rss = rss_of(proc.pid)
-            peak = max(peak, rss)
-            if rss > allowed:
-                why = f"RSS {rss / GIB:.2f} GiB passed the allowance of {allowed / GIB:.2f} GiB"
-            elif real_available() < MIN_FREE_MEMORY:
-                why = f"the machine had under {MIN_FREE_MEMORY / GIB:.0f} GiB available"
-            elif time.monotonic() - t0 > timeout:
-                why = f"over the timeout of {timeout:g} s"
-            if why:
-                proc.kill()
-                proc.communicate()
-                return "killed", why, {"peak_rss_seen": peak}
+    try:
+        while True:
+            try:
+                out, err = proc.communicate(timeout=0.1)
+                break
+            except subprocess.TimeoutExpired:
+                rss = rss_of(proc.pid)
+                peak = max(peak, rss)
+                if rss > allowed:
+                    why = (f"RSS {rss / GIB:.2f} GiB passed the allowance of "
+                           f"{allowed / GIB:.2f} GiB")
+                elif real_available() < MIN_FREE_MEMORY:
+                    why = f"the machine had under {MIN_FREE_MEMORY / GIB:.0f} GiB available"
+                elif time.monotonic() - t0 > timeout:
+                    why = f"over the timeout of {timeout:g} s"
+                if why:
+                    proc.kill()
+                    proc.communicate()
+                    return "killed", why, {"peak_rss_seen": peak}
+    finally:
+        if proc.poll() is None:               # the parent was interrupted: no orphan
+            proc.kill()
+            proc.communicate()
     for line in out.splitlines():
         if line.startswith(TIMES_PREFIX):
             return "ok", "", json.loads(line[len(TIMES_PREFIX):])
