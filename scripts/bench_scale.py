@@ -27,11 +27,25 @@ their measurements feed the memory estimates of the larger ones):
 ``--resume`` keeps the cases already measured (records with status ``ok``) and runs the
 rest; ``--report-only`` writes the report and the plot from the records without running
 anything; ``--plan`` prints what a run would do with the records there (each case's
-memory estimate, whether it fits, its time scaled from the measured cases). The report (``--out``) holds the command, the machine (CPU model, ISA, Dr.Jit's
-SIMD width, load average at start and end), the tables and the plot (``--plot``:
-frame, iso change, load + build and peak RSS against N, log-log). What the columns mean
-is in the report; the data sets, peers and memory model in
+memory estimate, whether it fits, its time scaled from the measured cases). The report
+(``--out``) holds the command, the machine (CPU model, ISA, Dr.Jit's SIMD width, the
+load average at start and end and as each case started), the tables and the plot
+(``--plot``: frame, iso change, load + build and peak RSS against N, log-log). What the
+columns mean is in the report; the data sets, peers and memory model in
 :mod:`isomitsuba.study.scale`.
+
+The full run (defaults: both data sets, N = 128 .. 1024, every type and peer), on a
+quiet machine; the same command continues an interrupted run::
+
+    rm -rf ~/.cache/isomitsuba/bench_scale/results       # old records; volumes kept
+    .venv/bin/python scripts/bench_scale.py --resume --out docs/results-scale.md
+
+Measured under load on the 2-core development machine (before the twolevel and
+onecopy branches): 0.6 min for the 18 cases of N = 128, 1.7 min at 256, 2.6 min at 384;
+``--plan`` then predicts ~6 min at 512, ~13 min at 768 and ~30 min at 1024, plus about
+6 min writing ~18 GiB of volumes to the cache (the brain's spline: ~20 s at 512, ~2 min
+at 1024): about an hour. With ~22 GiB available, sdfgrid is skipped at 768 and 1024
+(estimated ~24 and ~57 GiB).
 """
 
 from __future__ import annotations
@@ -74,14 +88,14 @@ def csv(kind, allowed=None, cast=str):
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=csv("data set", scale.DATASETS), default=list(scale.DATASETS),
-                   help="data sets, comma-separated (default: %(default)s)")
-    p.add_argument("--sizes", type=csv("size", cast=int), default=[128, 256, 384, 512],
-                   help="N, comma-separated (default: 128,256,384,512; the full run adds "
-                        "768,1024)")
+                   help=f"data sets, comma-separated (default: {','.join(scale.DATASETS)})")
+    p.add_argument("--sizes", type=csv("size", cast=int), default=list(scale.SIZES),
+                   help=f"N, comma-separated (default: {','.join(map(str, scale.SIZES))}, "
+                        "each case as memory allows)")
     p.add_argument("--dtypes", type=csv("sample type", scale.DTYPES), default=list(scale.DTYPES),
-                   help="sample types, comma-separated (default: %(default)s)")
+                   help=f"sample types, comma-separated (default: {','.join(scale.DTYPES)})")
     p.add_argument("--peers", type=csv("peer", scale.PEERS), default=list(scale.PEERS),
-                   help="peers, comma-separated (default: %(default)s)")
+                   help=f"peers, comma-separated (default: {','.join(scale.PEERS)})")
     p.add_argument("--res", type=int, default=512, help="frame edge (default: 512)")
     p.add_argument("--runs", type=int, default=5, help="timed frames (default: 5)")
     p.add_argument("--timeout", type=int, default=1800, help="seconds per case (default: 1800)")
