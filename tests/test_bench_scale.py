@@ -211,7 +211,8 @@ def test07_watchdog_kills_a_growing_child():
 def test08_report_and_plot(tmp_path):
     """The report holds the command, the machine, a table per data set with every case
     (the skipped one with its reason) and the plot; the plot is a PNG."""
-    recs = [measured("isosurface", 128, peak=0.2 * GIB), measured("isosurface", 256, peak=0.3 * GIB),
+    recs = [measured("isosurface", 128, peak=0.2 * GIB),
+            measured("isosurface", 256, peak=0.3 * GIB, frame_s=0.1),
             measured("sdfgrid", 128, peak=0.4 * GIB, mc_s=0.0),
             measured("mesh", 128, peak=0.3 * GIB, mc_s=0.2, faces=10),
             measured("isosurface", 128, data="brain4x", dtype="float32", peak=0.2 * GIB)]
@@ -233,6 +234,8 @@ def test08_report_and_plot(tmp_path):
     assert len(gyroid_rows) == 4 and "skipped" in gyroid_rows[-1]
     # iso change = rebuild + (frame after - frame) = 10 + 10 ms
     assert "| 20.0 " in gyroid_rows[0]
+    big = [line for line in text.splitlines() if line.startswith("| 256x")]
+    assert len(big) == 1 and big[0].rstrip().rstrip("|").rstrip().endswith("| 2.00")
     path = tmp_path / "p.png"
     scale.plot(recs + [skip], path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000

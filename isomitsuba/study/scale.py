@@ -650,20 +650,25 @@ def iso_change_s(t: dict) -> float:
 
 HEADER = ["volume (X x Y x Z)", "type", "peer", "load + build (s)", "MC (s)",
           "first frame (s)", "frame (ms)", "coverage", "iso change (ms)", "rebuild (ms)",
-          "frame after (ms)", "compiled", "peak RSS (GiB)", "estimate (GiB)", "RSS before (GiB)"]
+          "frame after (ms)", "compiled", "peak RSS (GiB)", "estimate (GiB)", "RSS before (GiB)",
+          "frame / smallest N's"]
 
 
-def row(r: Record) -> list:
+def row(r: Record, ref: Record | None = None) -> list:
+    """A table row of ``r``; ``ref``: the same data set, type and peer at the smallest N
+    measured (the last column: this frame over that one, at the same screen coverage)."""
     z, y, x = r.shape
     head = [f"{x}x{y}x{z}", r.dtype, r.peer]
     if r.status != "ok":
-        return head + [f"{r.status}: {r.reason}"] + [""] * 10 + [f"{r.estimate / GIB:.2f}", ""]
+        return (head + [f"{r.status}: {r.reason}"] + [""] * 10
+                + [f"{r.estimate / GIB:.2f}", "", ""])
     t = r.times
+    ratio = f"{t['frame_s'] / ref.times['frame_s']:.2f}" if ref is not None else ""
     return head + [f"{t['load_s']:.2f}", f"{t['mc_s']:.2f}" if "mc_s" in t else "",
                    f"{t['first_s']:.2f}", _ms(t["frame_s"]), f"{t['coverage']:.2f}",
                    _ms(iso_change_s(t)), _ms(t["rebuild_s"]), _ms(t["after_s"]),
                    str(t.get("change_compiled", "")), f"{t['peak_rss'] / GIB:.2f}",
-                   f"{r.estimate / GIB:.2f}", f"{t['rss_before'] / GIB:.2f}"]
+                   f"{r.estimate / GIB:.2f}", f"{t['rss_before'] / GIB:.2f}", ratio]
 
 
 def _order(r: Record):
@@ -733,7 +738,9 @@ def report(records, *, command: str, info: dict, load_start, load_end, plot: str
            "update; mesh: marching cubes, the new vertices and faces uploaded into the mesh, "
            "`params.update()`, as bench_core) + the frame after it - a frame "
            "(never below the rebuild); *compiled*: JIT kernels compiled during the change "
-           "and that frame. *estimate*: the predicted peak (`study.scale.estimate`).", ""]
+           "and that frame. *estimate*: the predicted peak (`study.scale.estimate`). *frame / "
+           "smallest N's*: the frame over the frame of the same data set, type and peer at "
+           "the smallest N measured (the same screen coverage).", ""]
     for name in DATASETS:
         if any(r.data == name for r in recs):
             out += [f"- `{name}`: {DATA_TEXT[name]}"]
@@ -744,7 +751,11 @@ def report(records, *, command: str, info: dict, load_start, load_end, plot: str
         out += ["## Plot", "", f"![frame, iso change, load + build and peak RSS against N]"
                 f"({plot})", ""]
     for name in DATASETS:
-        rows = [row(r) for r in recs if r.data == name]
+        smallest = {}
+        for r in recs:
+            if r.data == name and r.status == "ok":
+                smallest.setdefault((r.dtype, r.peer), r)      # recs are sorted by N
+        rows = [row(r, smallest.get((r.dtype, r.peer))) for r in recs if r.data == name]
         if rows:
             out += [f"## `{name}`", "", table(HEADER, rows), ""]
     skipped = [r for r in recs if r.status != "ok"]
