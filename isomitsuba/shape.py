@@ -160,7 +160,7 @@ from .errors import ParameterError, check_choice
 from .shape_props import (INSIDE, METHOD_PARAMETERS, PARAMETERS,  # noqa: F401
                           READER_PARAMETERS, IsoSurfaceArgs, parse_props, to_world_matrix)
 from .traversal import TRAVERSALS, make_traversal  # noqa: F401  (TRAVERSALS: re-export)
-from .traversal.macrocell import DEFAULT_BRICK, MinMaxBricks, occupied_box  # noqa: F401
+from .traversal.macrocell import DEFAULT_BRICK, MinMaxBricks, clip_box, occupied_box  # noqa: F401
 from .volume import Volume
 
 # Brick size of the box that rays are clipped to per iso-value (all traversals alike, so
@@ -333,8 +333,7 @@ class IsoSurface:
         iso_grid = self._iso_value if self._value_scale == 1.0 else \
             float(np.float32(self._iso_value) * np.float32(self._value_scale))
         self._iso = dr.opaque(mi.Float, iso_grid)
-        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), iso_grid,
-                              OCCUPIED_BRICK, self.volume.shape_xyz)
+        lo, hi = clip_box(self._bricks, iso_grid, OCCUPIED_BRICK, self.volume.shape_xyz)
         if dr.is_jit_v(mi.Float):
             self._occupied = (dr.opaque(mi.Vector3d, lo), dr.opaque(mi.Vector3d, hi))
         else:

@@ -81,6 +81,40 @@ def _reduce_bricks(a: np.ndarray, axis: int, brick: int, op) -> np.ndarray:
     return np.moveaxis(out, 0, axis)
 
 
+def coarsen_minmax(mins: np.ndarray, maxs: np.ndarray,
+                   factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (min, max) bricks ``factor`` times coarser than the bricks ``mins``, ``maxs``
+    ((Z, Y, X)): each coarse brick takes the extremes of the ``factor^3`` bricks it
+    covers (fewer at the far ends). Equal to :func:`brick_minmax` at the coarse size
+    (bricks share their boundary nodes, so the fine ones cover the coarse ones' nodes);
+    O(fine bricks), one axis at a time."""
+    out = []
+    for a, op in ((mins, np.minimum), (maxs, np.maximum)):
+        for axis in (0, 1, 2):                   # Z first: later passes read less
+            a = _reduce_blocks(a, axis, factor, op)
+        out.append(a)
+    return out[0], out[1]
+
+
+def _reduce_blocks(a: np.ndarray, axis: int, factor: int, op) -> np.ndarray:
+    """``op`` over every ``factor`` consecutive elements along ``axis`` (the last block
+    may be shorter): elementwise ops on strided views, as :func:`_reduce_bricks`."""
+    a = np.moveaxis(a, axis, 0)
+    n = a.shape[0]
+    full = n // factor
+    parts = []
+    if full:
+        out = op(a[0:full * factor:factor], a[1:full * factor:factor]) if factor > 1 \
+            else a[:full].copy()
+        for o in range(2, factor):
+            op(out, a[o:full * factor:factor], out=out)
+        parts.append(out)
+    if full * factor < n:
+        parts.append(op.reduce(a[full * factor:], axis=0)[None])
+    out = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    return np.moveaxis(out, 0, axis)
+
+
 def occupied_box(mins: np.ndarray, maxs: np.ndarray, iso: float, brick: int,
                  shape_xyz) -> tuple[list, list]:
     """Grid-space corners ``(lo, hi)`` (X, Y, Z) of the bounding box of the bricks
@@ -96,6 +130,82 @@ def occupied_box(mins: np.ndarray, maxs: np.ndarray, iso: float, brick: int,
         lo.append(float(hit[0] * brick))
         hi.append(float(min((hit[-1] + 1) * brick, n - 1)))
     return lo, hi
+
+
+# Volumes whose clip-box bricks number more than this find the clip box coarse level
+# first (clip_box): below it the flat scan of occupied_box takes well under a millisecond
+HIER_CLIP_BRICKS = 2 ** 18
+
+
+def clip_box(bricks: "MinMaxBricks", iso: float, brick: int, shape_xyz) -> tuple[list, list]:
+    """:func:`occupied_box` of the ``brick``-cell bricks of ``bricks``, found through the
+    coarse bricks of :func:`coarse_size` where there are many (the same box, at a cost
+    proportional to the coarse bricks plus a few fine slabs)."""
+    mins, maxs = bricks(brick)
+    if mins.size <= HIER_CLIP_BRICKS:
+        return occupied_box(mins, maxs, iso, brick, shape_xyz)
+    coarse = coarse_size(shape_xyz, brick)
+    return occupied_box_coarse_first(mins, maxs, *bricks(coarse), coarse // brick, iso,
+                                     brick, shape_xyz)
+
+
+def occupied_box_coarse_first(mins, maxs, cmins, cmaxs, factor: int, iso: float,
+                              brick: int, shape_xyz) -> tuple[list, list]:
+    """:func:`occupied_box` of the fine bricks ``mins``, ``maxs``, exactly, from the
+    coarse bricks ``cmins``, ``cmaxs`` (``factor`` fine bricks per coarse edge,
+    :func:`coarsen_minmax`) first: a fine brick whose range holds ``iso`` lies in a
+    coarse brick whose range holds it, so per axis only the fine bricks of the first
+    (last) coarse slabs that hold it are scanned, cropped to the coarse box on the
+    other axes; a slab whose fine bricks all miss passes the search to the next one."""
+    empty = [0.0] * 3, [-1.0] * 3
+    creach = (cmins <= iso) & (cmaxs >= iso)            # (Cz, Cy, Cx)
+    if not creach.any():
+        return empty
+    hits = [np.flatnonzero(creach.any(axis=tuple(a for a in range(3) if a != axis)))
+            for axis in range(3)]                       # coarse slabs per tensor axis
+
+    def first_fine(axis, slabs):
+        # The first fine slab along `axis` with a brick holding iso, scanning the
+        # coarse slabs in the order given (each cropped to the coarse bricks in it that
+        # hold iso); None if none has
+        other = tuple(a for a in range(3) if a != axis)
+        for c in slabs:
+            here = np.take(creach, c, axis=axis)             # 2D: the other two axes
+            sl = [None] * 3
+            for a, rows in zip(other, (here.any(axis=1), here.any(axis=0))):
+                r = np.flatnonzero(rows)
+                sl[a] = slice(r[0] * factor, (r[-1] + 1) * factor)
+            sl[axis] = slice(c * factor, (c + 1) * factor)
+            sl = tuple(sl)
+            h = np.flatnonzero(((mins[sl] <= iso) & (maxs[sl] >= iso)).any(axis=other))
+            if len(h):
+                return c * factor + h, c
+        return None, None
+
+    lo, hi = [], []
+    for axis, n in zip((2, 1, 0), shape_xyz):           # X, Y, Z
+        first, c_first = first_fine(axis, hits[axis])
+        if first is None:                                # no fine brick holds iso
+            return empty
+        last, _ = first_fine(axis, [c for c in hits[axis][::-1] if c >= c_first])
+        lo.append(float(first[0] * brick))
+        hi.append(float(min((last[-1] + 1) * brick, n - 1)))
+    return lo, hi
+
+
+def coarse_size(shape_xyz, brick: int) -> int:
+    """Cells per coarse brick edge of the two-level structures: the smallest power of
+    two >= 4 ``brick`` that leaves at most :data:`COARSE_PER_AXIS` coarse bricks along
+    every axis (so that the per-iso rebuild on them takes a few milliseconds)."""
+    cells = max(max(n - 1 for n in shape_xyz), 1)
+    size = 4 * brick
+    while -(-cells // size) > COARSE_PER_AXIS:
+        size *= 2
+    return size
+
+
+# Coarse bricks per axis at most (coarse_size): 64^3 distances rebuild in ~3 ms
+COARSE_PER_AXIS = 64
 
 
 # Distances are capped (a smaller distance only means a shorter, still safe, leap); this
@@ -175,7 +285,15 @@ class MinMaxBricks:
 
     def __call__(self, size: int):
         if size not in self._built:
-            self._built[size] = brick_minmax(self.values, size)
+            # A coarser size from a finer one it is a multiple of (the same values:
+            # the finer bricks cover the coarser ones' nodes), O(finer bricks), else
+            # from the samples
+            finer = [s for s in self._built if s < size and size % s == 0]
+            if finer:
+                s = max(finer)
+                self._built[size] = coarsen_minmax(*self._built[s], size // s)
+            else:
+                self._built[size] = brick_minmax(self.values, size)
         return self._built[size]
 
 
@@ -209,6 +327,119 @@ class BrickDistance:
                 dr.select(occupied, mi.Vector3i(1), hi - lo))
 
 
+# ------------------------------------------------------------------ two levels ----------
+
+CODE_MAX = 0xFFFF      # brick bounds are 16-bit codes, (min, max) packed in one word
+
+
+@dataclass
+class BoundCodes:
+    """How :func:`brick_codes` turns brick bounds into 16-bit codes: code ``q`` stands
+    for the value ``offset + q * step``. Integer samples spanning at most 65536 values
+    get ``step`` 1 and ``margin`` 0: the codes are the values, exactly. Others get
+    ``step`` = range / 65535 and a margin of one code on each side (the float32
+    rounding of the code is far below one code), so a brick's min code never stands
+    for more than its min, its max code never for less than its max: a conservative
+    bound, never one that skips a brick holding the iso-value."""
+    offset: float
+    step: float
+    margin: int
+
+    def iso_codes(self, iso: float) -> tuple[int, int]:
+        """``(q_lo, q_hi)``: a brick whose ``[min, max]`` holds ``iso`` has min code
+        <= ``q_lo`` and max code >= ``q_hi`` (the kernel's test, two integer compares).
+        ``iso`` rounded to float32 first, as the kernel compares the samples with it."""
+        x = (float(np.float32(iso)) - self.offset) / self.step
+        q_lo = int(np.floor(x)) + self.margin
+        q_hi = int(np.ceil(x)) - self.margin
+        return min(max(q_lo, 0), CODE_MAX), min(max(q_hi, 0), CODE_MAX)
+
+
+def brick_codes(mins: np.ndarray, maxs: np.ndarray, integer: bool):
+    """``(words, codes)``: per brick of ``mins``, ``maxs`` (float32, (Z, Y, X)) one
+    uint32 word, the min code in the low 16 bits and the max code in the high ones
+    (flat, (Z, Y, X) order), and the :class:`BoundCodes` they follow (``integer``:
+    the samples are integers). O(bricks), a slab of bricks at a time."""
+    lo, hi = float(mins.min()), float(maxs.max())
+    if integer and hi - lo <= CODE_MAX:
+        codes = BoundCodes(lo, 1.0, 0)
+    else:
+        codes = BoundCodes(lo, (hi - lo) / CODE_MAX if hi > lo else 1.0, 1)
+    words = np.empty(mins.size, np.uint32)
+    plane = mins[0].size
+    inv = np.float32(1.0 / codes.step)
+    off = np.float32(codes.offset)
+    for z0 in range(0, mins.shape[0], 16):
+        out = words[z0 * plane:(z0 + 16) * plane]
+        q_min = (mins[z0:z0 + 16].ravel() - off) * inv
+        q_max = (maxs[z0:z0 + 16].ravel() - off) * inv
+        np.floor(q_min, out=q_min)
+        np.ceil(q_max, out=q_max)
+        if codes.margin:
+            q_min -= codes.margin
+            q_max += codes.margin
+        np.clip(q_min, 0, CODE_MAX, out=q_min)
+        np.clip(q_max, 0, CODE_MAX, out=q_max)
+        out[:] = q_max.astype(np.uint32)
+        out <<= 16
+        out |= q_min.astype(np.uint32)
+    return words, codes
+
+
+@dataclass
+class TwoLevel:
+    """Skip structure of :class:`Macrocell` at ``levels=2``: a coarse level of
+    ``coarse``^3-cell bricks (``coarse_xyz`` per axis) with the per-iso Chebyshev
+    distance of :class:`BrickDistance` (uint8, ``distance``), over a fine level of
+    ``brick``^3-cell bricks (``bricks_xyz``) whose bounds are iso-independent 16-bit
+    codes, packed (min, max) in one uint32 word per brick (``words``, built once,
+    :func:`brick_codes`) and compared in the kernel with the opaque ``q_lo``, ``q_hi``
+    of the iso-value (:meth:`BoundCodes.iso_codes`). Only the coarse distances and
+    the two codes change with the iso-value. Flat arrays in (Z, Y, X) order; every
+    field a dataclass field (see :class:`~isomitsuba.grid.GridStore`)."""
+    brick: int
+    bricks_xyz: tuple
+    coarse: int
+    coarse_xyz: tuple
+    cells_xyz: tuple
+    words: object = None
+    distance: object = None
+    q_lo: object = None
+    q_hi: object = None
+
+    def box(self, idx, iso, active):
+        """``(occupied, lo, size)`` for cell ``idx``: where the coarse brick is at
+        Chebyshev distance ``D > 0`` from every coarse brick that may hold the
+        iso-value, the empty cube of coarse bricks within ``D - 1`` of it (as
+        :class:`BrickDistance`); else the cell itself where its fine brick's codes
+        may hold the iso-value, else that fine brick (empty)."""
+        cells = mi.Vector3i(self.cells_xyz)
+        # ---- Coarse level: the leap over a cube of empty coarse bricks
+        cshift = self.coarse.bit_length() - 1
+        cx, cy, _ = self.coarse_xyz
+        mc = idx >> cshift
+        cb = mi.UInt32(mc.x) + cx * (mi.UInt32(mc.y) + cy * mi.UInt32(mc.z))
+        dist = mi.Int32(gather(self.distance, cb, active, getattr(mi, "UInt8", None)))
+        far = dist > 0
+        # ---- Fine level: the brick's codes against the iso-value's (one gather)
+        shift = self.brick.bit_length() - 1
+        bx, by, _ = self.bricks_xyz
+        m = idx >> shift
+        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+        near = active & ~far
+        w = mi.UInt32(gather(self.words, b, near, mi.UInt32))
+        occupied = near & ((w & CODE_MAX) <= self.q_lo) & ((w >> 16) >= self.q_hi)
+        lo = dr.select(far, dr.maximum((mc - (dist - 1)) << cshift, 0), m << shift)
+        hi = dr.select(far, dr.minimum((mc + dist) << cshift, cells),
+                       dr.minimum((m + 1) << shift, cells))
+        return (occupied, dr.select(occupied, idx, lo),
+                dr.select(occupied, mi.Vector3i(1), hi - lo))
+
+
+# Two levels where the fine bricks number more than this (levels="auto"): chosen by
+# scripts/bench_scale.py (docs/results-scale.md)
+TWO_LEVEL_BRICKS = 2 ** 21
+
 DEFAULT_BRICK = 2      # chosen by scripts/bench_core.py (docs/results-core.md)
 
 
@@ -217,27 +448,73 @@ class Macrocell(CellTraversal):
     field rebuilt per iso-value)."""
 
     name = "macrocell"
-    parameters = {"brick": DEFAULT_BRICK}
+    parameters = {"brick": DEFAULT_BRICK, "levels": "auto", "coarse": "auto"}
 
     @classmethod
     def parse(cls, name, value):
-        # "brick": a power of two >= 2, written as an integer
+        if name == "levels":
+            # "auto" (by the number of bricks: TWO_LEVEL_BRICKS), 1 or 2
+            text = str(value).strip()
+            if text not in ("auto", "1", "2"):
+                raise ParameterError(f'isosurface: levels must be "auto", 1 or 2, got '
+                                     f'"{value}"')
+            return text if text == "auto" else int(text)
+        if name == "coarse" and str(value).strip() == "auto":
+            return "auto"
+        # "brick", "coarse": a power of two >= 2, written as an integer
         try:
-            brick = int(value)
+            size = int(value)
         except (TypeError, ValueError):
-            brick = 0
-        if brick < 2 or brick & (brick - 1) or str(value).strip() != str(brick):
-            raise ParameterError(f'isosurface: brick must be a power of two >= 2, got '
-                                 f'"{value}"')
-        return brick
+            size = 0
+        if size < 2 or size & (size - 1) or str(value).strip() != str(size):
+            extra = ' or "auto"' if name == "coarse" else ""
+            raise ParameterError(f'isosurface: {name} must be a power of two >= 2{extra}, '
+                                 f'got "{value}"')
+        return size
 
     def build(self, values, bricks):
-        # The min-max bricks stay on the CPU: the kernel reads only the distances
-        # derived from them per iso-value (set_iso)
+        cells = tuple(n - 1 for n in values.shape[::-1])
         self._mins, self._maxs = bricks(self.brick)
-        self.skip = BrickDistance(self.brick, self._mins.shape[::-1],
-                                  tuple(n - 1 for n in values.shape[::-1]))
+        self.two_level = (self._mins.size > TWO_LEVEL_BRICKS if self.levels == "auto"
+                          else self.levels == 2)
+        if not self.two_level:
+            # The min-max bricks stay on the CPU: the kernel reads only the distances
+            # derived from them per iso-value (set_iso)
+            self.skip = BrickDistance(self.brick, self._mins.shape[::-1], cells)
+            return
+        coarse = coarse_size(values.shape[::-1], self.brick) if self.coarse == "auto" \
+            else self.coarse
+        if coarse <= self.brick:
+            raise ParameterError(f"isosurface: coarse ({coarse}) must be larger than "
+                                 f"brick ({self.brick})")
+        # The fine bounds as codes in the kernel (once per volume); the coarse bounds
+        # stay on the CPU, for the per-iso distances
+        self._cmins, self._cmaxs = bricks(coarse)
+        words, self._codes = brick_codes(self._mins, self._maxs,
+                                         np.dtype(values.dtype).kind in "iu")
+        jit = dr.is_jit_v(mi.Float)
+        self.skip = TwoLevel(self.brick, self._mins.shape[::-1], coarse,
+                             self._cmins.shape[::-1], cells,
+                             words=dr.copy(mi.UInt32(words)) if jit else words)
+        del words
+        if jit:
+            dr.eval(self.skip.words)
 
     def set_iso(self, iso):
-        dist = empty_distance(self._mins, self._maxs, iso).ravel()
-        self.skip.distance = dr.copy(mi.UInt8(dist)) if dr.is_jit_v(mi.Float) else dist
+        jit = dr.is_jit_v(mi.Float)
+        if not self.two_level:
+            dist = empty_distance(self._mins, self._maxs, iso).ravel()
+            self.skip.distance = dr.copy(mi.UInt8(dist)) if jit else dist
+            return
+        dist = empty_distance(self._cmins, self._cmaxs, iso).ravel()
+        q_lo, q_hi = self._codes.iso_codes(iso)
+        self.skip.distance = dr.copy(mi.UInt8(dist)) if jit else dist
+        self.skip.q_lo = dr.opaque(mi.UInt32, q_lo) if jit else q_lo
+        self.skip.q_hi = dr.opaque(mi.UInt32, q_hi) if jit else q_hi
+
+    def describe(self) -> str:
+        levels = getattr(self, "two_level", None)
+        if levels is None:
+            return super().describe()
+        extra = f", coarse={self.skip.coarse}" if levels else ""
+        return f"{self.name}(brick={self.brick}, levels={2 if levels else 1}{extra})"
