@@ -75,6 +75,18 @@ directly (no triangle mesh in between).
      - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
        cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
        (Default: 2, chosen in ``docs/results-core.md``)
+   * - levels
+     - string
+     - ``macrocell`` only: ``1`` (a Chebyshev distance per brick, rebuilt per
+       iso-value), ``2`` (per brick iso-independent (min, max) codes compared in the
+       kernel, under coarse bricks whose distances alone are rebuilt per iso-value:
+       iso changes in milliseconds at any size) or ``auto`` (two levels above 2^18
+       bricks, i.e. volumes over 128^3 at brick 2). (Default: ``auto``)
+   * - coarse
+     - string
+     - ``macrocell`` with two levels: cells per coarse brick edge, a power of two
+       larger than ``brick``, or ``auto`` (>= 4 ``brick``, at most 64 coarse bricks
+       per axis). (Default: ``auto``)
    * - depth
      - integer
      - ``octree`` only: levels below the root, nodes of 2^depth ... 2 cells. (Default: 4)
@@ -323,10 +335,11 @@ class IsoSurface:
         """Change the iso-value (must lie strictly inside the data range).
 
         The value is an opaque kernel input, so no kernel is recompiled. Only what the
-        traversal derives from the iso-value is rebuilt (``macrocell``: the per-brick
-        empty-space distances, numpy on the iso-independent min-max bricks, one byte per
-        brick uploaded), and the box of the bricks that may hold the surface, to which
-        rays are clipped.
+        traversal derives from the iso-value is rebuilt (``macrocell``: the empty-space
+        distances, numpy on the iso-independent min-max bricks, one byte per brick
+        uploaded, or per coarse brick with two levels), and the box of the bricks that
+        may hold the surface, to which rays are clipped (coarse bricks first in large
+        volumes: :func:`~isomitsuba.traversal.macrocell.clip_box`).
         """
         self._iso_value = self.volume.check_iso(iso)
         # In the grid store's units (scaled like the samples: _build_grid)

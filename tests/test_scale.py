@@ -22,7 +22,7 @@ from isomitsuba.volume import memory_available, read_volume
 def test01_refusal_names_bytes_needed_and_available(tmp_path, monkeypatch):
     """A 2048^3 uint16 raw file (16 GiB of samples; the header alone claims it) with
     8 GiB available: refused before reading, the message names the bytes needed
-    (2^33 samples x (2 + 1.125) bytes) and available; < 1 MiB allocated."""
+    (2^33 samples x (2 + 2.02) bytes) and available; < 1 MiB allocated."""
     monkeypatch.setenv("ISOMITSUBA_MEMORY", str(8 << 30))
     path = tmp_path / "ct_2048x2048x2048_uint16.raw"
     path.write_bytes(bytes(64))
@@ -36,26 +36,26 @@ def test01_refusal_names_bytes_needed_and_available(tmp_path, monkeypatch):
     msg = str(err.value)
     print(msg)
     assert "give 8589934592 samples, more than fit in memory" in msg
-    assert f"they need {int(2 ** 33 * 3.125)} bytes (25 GiB" in msg
+    assert f"they need {int(2 ** 33 * 4.02)} bytes (32.2 GiB" in msg
     assert "8589934592 bytes (8 GiB) are available ($ISOMITSUBA_MEMORY)" in msg
     assert "\n" not in msg and peak < 1 << 20
 
 
 def test02_the_memory_available_decides(tmp_path, monkeypatch):
     """Not a fixed sample cap: with 1 MiB available a 64^3 uint8 raw (262144 samples,
-    557056 bytes with its bricks) is read and a 128^3 one refused; float64 samples
+    791674 bytes with its acceleration structures) is read and a 128^3 one refused; float64 samples
     count their float32 copy too; without the override, MemAvailable decides."""
     for n in (64, 128):
         (tmp_path / f"v_{n}x{n}x{n}_uint8.raw").write_bytes(bytes(n ** 3))
     (tmp_path / "w_40x40x40_float64.raw").write_bytes(bytes(8 * 40 ** 3))
     monkeypatch.setenv("ISOMITSUBA_MEMORY", str(1 << 20))
     assert read_volume(tmp_path / "v_64x64x64_uint8.raw").data.dtype == np.uint8
-    with pytest.raises(VolumeDataError, match=r"need 4456448 bytes .* 1048576 bytes"):
+    with pytest.raises(VolumeDataError, match=r"need 6333399 bytes .* 1048576 bytes"):
         read_volume(tmp_path / "v_128x128x128_uint8.raw")
-    # 64000 samples x (8 + 4 + 1.125) = 840000 bytes: fits; at 800000 it does not
+    # 64000 samples x (8 + 4 + 2.02) = 897280 bytes: fits; at 800000 it does not
     read_volume(tmp_path / "w_40x40x40_float64.raw")
     monkeypatch.setenv("ISOMITSUBA_MEMORY", "800000")
-    with pytest.raises(VolumeDataError, match=r"need 840000 bytes"):
+    with pytest.raises(VolumeDataError, match=r"need 897280 bytes"):
         read_volume(tmp_path / "w_40x40x40_float64.raw")
     monkeypatch.delenv("ISOMITSUBA_MEMORY")
     assert memory_available() > 64 << 20
@@ -136,6 +136,9 @@ def test05_no_recompiles_on_iso_change_512(mi, dr):
     # one byte per sample: 4 samples per UInt32 word
     assert shape._grid.dtype == "uint8" and dr.width(shape._grid.values) == n ** 3 // 4
     assert type(shape._grid.values).__name__ in ("UInt", "UInt32")
+    # the default traversal uses its two-level structure at this size: only the coarse
+    # distances and two codes change with the iso-value
+    assert shape.grid_traversal.two_level and shape.grid_traversal.skip.coarse == 8
     o, d = parallel_rays(60, 450, 128, [0.05, 0.03, 1.0], -20.0)
     ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
     flag = dr.flag(dr.JitFlag.KernelHistory)

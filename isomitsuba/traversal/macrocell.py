@@ -13,8 +13,18 @@ surface. A ray in a brick at distance ``D > 0`` can leap across the whole cube o
 ``(2D - 1)^3`` bricks around it, which is empty by construction. That is one byte per
 brick, and far fewer loop iterations than stepping brick by brick.
 
-:class:`Macrocell` is the traversal (``brick`` cells per brick edge), with
-:class:`BrickDistance` as the skip structure of the cell loop (:mod:`.dda`);
+That rebuild is proportional to the number of bricks: ~0.2 s for the 16.7 M bricks of
+a 512^3 volume. Above :data:`TWO_LEVEL_BRICKS` bricks (``levels="auto"``) the
+traversal uses two levels instead (:class:`TwoLevel`): the fine bricks' bounds, and
+those of the 3^3 bricks around each, become iso-independent 16-bit codes compared with
+the iso-value's codes in the kernel (:func:`two_level_words`, one uint64 gather), and
+only a coarse level of ``coarse``^3-cell bricks (<= 64 per axis, :func:`coarse_size`)
+keeps the per-iso Chebyshev distance. The clip box is found coarse bricks first
+(:func:`clip_box`), the same box as the flat scan.
+
+:class:`Macrocell` is the traversal (``brick`` cells per brick edge, ``levels``,
+``coarse``), with :class:`BrickDistance` or :class:`TwoLevel` as the skip structure
+of the cell loop (:mod:`.dda`);
 :class:`MinMaxBricks` caches the min-max bricks of a volume per brick size, for every
 traversal that needs them and for the box rays are clipped to.
 """
@@ -355,35 +365,78 @@ class BoundCodes:
         return min(max(q_lo, 0), CODE_MAX), min(max(q_hi, 0), CODE_MAX)
 
 
-def brick_codes(mins: np.ndarray, maxs: np.ndarray, integer: bool):
-    """``(words, codes)``: per brick of ``mins``, ``maxs`` (float32, (Z, Y, X)) one
-    uint32 word, the min code in the low 16 bits and the max code in the high ones
-    (flat, (Z, Y, X) order), and the :class:`BoundCodes` they follow (``integer``:
-    the samples are integers). O(bricks), a slab of bricks at a time."""
-    lo, hi = float(mins.min()), float(maxs.max())
+def bound_codes(lo: float, hi: float, integer: bool) -> BoundCodes:
+    """The :class:`BoundCodes` of samples in ``[lo, hi]`` (``integer``: integer
+    samples, coded exactly where they span at most 65536 values)."""
     if integer and hi - lo <= CODE_MAX:
-        codes = BoundCodes(lo, 1.0, 0)
-    else:
-        codes = BoundCodes(lo, (hi - lo) / CODE_MAX if hi > lo else 1.0, 1)
-    words = np.empty(mins.size, np.uint32)
-    plane = mins[0].size
+        return BoundCodes(lo, 1.0, 0)
+    return BoundCodes(lo, (hi - lo) / CODE_MAX if hi > lo else 1.0, 1)
+
+
+def brick_codes(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes) -> np.ndarray:
+    """Per brick of ``mins``, ``maxs`` (float32, any shape) one uint32 word, flat: the
+    min code (rounded down, :class:`BoundCodes`) in the low 16 bits, the max code
+    (rounded up) in the high ones."""
     inv = np.float32(1.0 / codes.step)
     off = np.float32(codes.offset)
-    for z0 in range(0, mins.shape[0], 16):
-        out = words[z0 * plane:(z0 + 16) * plane]
-        q_min = (mins[z0:z0 + 16].ravel() - off) * inv
-        q_max = (maxs[z0:z0 + 16].ravel() - off) * inv
-        np.floor(q_min, out=q_min)
-        np.ceil(q_max, out=q_max)
-        if codes.margin:
-            q_min -= codes.margin
-            q_max += codes.margin
-        np.clip(q_min, 0, CODE_MAX, out=q_min)
-        np.clip(q_max, 0, CODE_MAX, out=q_max)
-        out[:] = q_max.astype(np.uint32)
-        out <<= 16
-        out |= q_min.astype(np.uint32)
-    return words, codes
+    q_min = np.floor((mins.ravel() - off) * inv)
+    q_max = np.ceil((maxs.ravel() - off) * inv)
+    if codes.margin:
+        q_min -= codes.margin
+        q_max += codes.margin
+    np.clip(q_min, 0, CODE_MAX, out=q_min)
+    np.clip(q_max, 0, CODE_MAX, out=q_max)
+    words = q_max.astype(np.uint32)
+    words <<= 16
+    words |= q_min.astype(np.uint32)
+    return words
+
+
+def dilate_minmax(mins: np.ndarray, maxs: np.ndarray, radius: int):
+    """Per brick, the (min, max) over the cube of ``2 radius + 1`` bricks around it
+    (clipped to the grid): separable, ``2 radius`` elementwise ops per axis."""
+    out = []
+    for a, op in ((mins, np.minimum), (maxs, np.maximum)):
+        for axis in range(3):
+            b = a.copy()
+            n = a.shape[axis]
+            for r in range(1, min(radius, n - 1) + 1):
+                lo = [slice(None)] * 3
+                hi = [slice(None)] * 3
+                lo[axis], hi[axis] = slice(None, n - r), slice(r, None)
+                op(b[tuple(hi)], a[tuple(lo)], out=b[tuple(hi)])
+                op(b[tuple(lo)], a[tuple(hi)], out=b[tuple(lo)])
+            a = b
+        out.append(a)
+    return out[0], out[1]
+
+
+# Fine bricks around a fine brick whose bounds the two-level word also holds (TwoLevel)
+NEAR_RADIUS = 1
+# Brick planes (Z) coded at a time by two_level_words (bounds its temporaries)
+SLAB = 16
+
+
+def two_level_words(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes,
+                    radius: int = None) -> np.ndarray:
+    """The fine words of :class:`TwoLevel`, flat uint64 in (Z, Y, X) order: the low 32
+    bits the codes of the brick's own (min, max), the high 32 those of the cube of
+    ``2 radius + 1`` bricks around it (:func:`dilate_minmax`). A slab of
+    :data:`SLAB` brick planes at a time (with ``radius`` planes of halo)."""
+    radius = NEAR_RADIUS if radius is None else radius
+    nz = mins.shape[0]
+    plane = mins[0].size
+    words = np.empty(mins.size, np.uint64)
+    for z0 in range(0, nz, SLAB):
+        z1 = min(z0 + SLAB, nz)
+        h0, h1 = max(z0 - radius, 0), min(z1 + radius, nz)
+        dmins, dmaxs = dilate_minmax(mins[h0:h1], maxs[h0:h1], radius)
+        near = brick_codes(dmins[z0 - h0:z1 - h0], dmaxs[z0 - h0:z1 - h0], codes)
+        out = words[z0 * plane:z1 * plane]
+        out[:] = near
+        out <<= np.uint64(32)
+        out |= brick_codes(mins[z0:z1], maxs[z0:z1], codes)
+    return words
 
 
 @dataclass
@@ -402,6 +455,7 @@ class TwoLevel:
     coarse: int
     coarse_xyz: tuple
     cells_xyz: tuple
+    radius: int = NEAR_RADIUS
     words: object = None
     distance: object = None
     q_lo: object = None
@@ -427,18 +481,22 @@ class TwoLevel:
         m = idx >> shift
         b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
         near = active & ~far
-        w = mi.UInt32(gather(self.words, b, near, mi.UInt32))
-        occupied = near & ((w & CODE_MAX) <= self.q_lo) & ((w >> 16) >= self.q_hi)
-        lo = dr.select(far, dr.maximum((mc - (dist - 1)) << cshift, 0), m << shift)
+        w = gather(self.words, b, near, mi.UInt64)
+        own, around = mi.UInt32(w & 0xFFFFFFFF), mi.UInt32(w >> 32)
+        occupied = near & ((own & CODE_MAX) <= self.q_lo) & ((own >> 16) >= self.q_hi)
+        wide = ((around & CODE_MAX) > self.q_lo) | ((around >> 16) < self.q_hi)
+        r = dr.select(wide, mi.Int32(self.radius), 0)    # empty bricks around m
+        lo = dr.select(far, dr.maximum((mc - (dist - 1)) << cshift, 0),
+                       dr.maximum((m - r) << shift, 0))
         hi = dr.select(far, dr.minimum((mc + dist) << cshift, cells),
-                       dr.minimum((m + 1) << shift, cells))
+                       dr.minimum((m + r + 1) << shift, cells))
         return (occupied, dr.select(occupied, idx, lo),
                 dr.select(occupied, mi.Vector3i(1), hi - lo))
 
 
 # Two levels where the fine bricks number more than this (levels="auto"): chosen by
 # scripts/bench_scale.py (docs/results-scale.md)
-TWO_LEVEL_BRICKS = 2 ** 21
+TWO_LEVEL_BRICKS = 2 ** 18
 
 DEFAULT_BRICK = 2      # chosen by scripts/bench_core.py (docs/results-core.md)
 
@@ -490,12 +548,13 @@ class Macrocell(CellTraversal):
         # The fine bounds as codes in the kernel (once per volume); the coarse bounds
         # stay on the CPU, for the per-iso distances
         self._cmins, self._cmaxs = bricks(coarse)
-        words, self._codes = brick_codes(self._mins, self._maxs,
-                                         np.dtype(values.dtype).kind in "iu")
+        self._codes = bound_codes(float(self._cmins.min()), float(self._cmaxs.max()),
+                                  np.dtype(values.dtype).kind in "iu")
+        words = two_level_words(self._mins, self._maxs, self._codes)
         jit = dr.is_jit_v(mi.Float)
         self.skip = TwoLevel(self.brick, self._mins.shape[::-1], coarse,
-                             self._cmins.shape[::-1], cells,
-                             words=dr.copy(mi.UInt32(words)) if jit else words)
+                             self._cmins.shape[::-1], cells, NEAR_RADIUS,
+                             words=dr.copy(mi.UInt64(words)) if jit else words)
         del words
         if jit:
             dr.eval(self.skip.words)

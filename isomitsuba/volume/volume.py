@@ -39,12 +39,17 @@ import numpy as np
 
 from ..errors import ParameterError, VolumeDataError
 
-# Bytes per sample of what the shape builds beside the samples (macrocell and clip-box
-# min-max bricks of 2^3 cells: 2 float32 per 8 samples, and one distance byte per brick)
-ACCELERATION_BYTES_PER_SAMPLE = 1.125
+# Bytes per sample of what the shape builds beside the samples, the larger of the
+# default traversal's two structures (docs/volumes.md, "Acceleration structures"):
+# min-max bricks of 2^3 cells on the CPU (2 float32 per 8 samples: 1) and, with
+# macrocell's two levels (volumes above 128^3), one uint64 word of codes per brick on
+# the device (1) and the coarse level (8^3 or 16^3 cells: 0.02); one level instead
+# keeps one distance byte per brick (0.125)
+ACCELERATION_BYTES_PER_SAMPLE = 2.02
 # Peak bytes per sample of the acceleration structures while the shape is built: the
-# bricks above plus the per-iso rebuild's temporaries (~10 bytes per brick); the bound
-# of tests/test_scale.py (peak RSS <= 1.25 x the sample bytes + this, measured 2.3)
+# structures above plus the build's and the per-iso rebuild's temporaries (a slab of
+# bricks at a time); the bound of tests/test_scale.py (peak RSS <= 1.25 x the sample
+# bytes + this; measured at 256^3 with two levels: 2.5 beyond the samples)
 ACCELERATION_PEAK_BYTES_PER_SAMPLE = 2.5
 # Environment variable that overrides the memory a volume may take (bytes), e.g. to
 # refuse early on a shared machine; default: MemAvailable of /proc/meminfo
