@@ -12,7 +12,7 @@ import pytest
 
 from isomitsuba.errors import ParameterError
 from isomitsuba.study.fields import gyroid_ball
-from isomitsuba.traversal.macrocell import (CODE_MAX, NEAR_RADIUS, TWO_LEVEL_BRICKS,
+from isomitsuba.traversal.macrocell import (CODE_MAX, NEAR_RADII, TWO_LEVEL_BRICKS,
                                             Macrocell, MinMaxBricks, bound_codes,
                                             brick_minmax, coarse_size, coarsen_minmax,
                                             dilate_minmax, empty_distance,
@@ -53,21 +53,29 @@ def test01_codes_are_safe_and_exact_for_integers(dtype):
     mins, maxs = brick_minmax(v, 2)
     codes = bound_codes(float(mins.min()), float(maxs.max()), np.dtype(dtype).kind in "iu")
     words = two_level_words(mins, maxs, codes).reshape(mins.shape)
-    own, around = words & 0xFFFFFFFF, words >> np.uint64(32)
+    own = words & np.uint64(0xFFFFFFFF)
+    cubes = [(words >> np.uint64(32 + 16 * c)) & np.uint64(0xFFFF) for c in (0, 1)]
+    leapt = 0
     for iso in (iso0, iso0 + 7.25, iso0 - 11.5, float(mins.min()) + 0.25):
         q_lo, q_hi = codes.iso_codes(iso)
-        passes = lambda w: ((w & CODE_MAX) <= q_lo) & ((w >> np.uint64(16)) >= q_hi)
+        passes = ((own & CODE_MAX) <= q_lo) & ((own >> np.uint64(16)) >= q_hi)
         truth = brute_occupied(mins, maxs, iso)
         assert truth.any()
-        assert np.all(passes(own)[truth])
+        assert np.all(passes[truth])
         if np.dtype(dtype).kind in "iu":
-            assert np.array_equal(passes(own), truth), (dtype, iso)
-        # the cube around a brick holds iso where any brick within the radius does
-        near = np.zeros_like(truth)
-        r = NEAR_RADIUS
-        for k, j, i in np.argwhere(truth):
-            near[max(k - r, 0):k + r + 1, max(j - r, 0):j + r + 1, max(i - r, 0):i + r + 1] = True
-        assert np.all(passes(around)[near]), (dtype, iso)
+            assert np.array_equal(passes, truth), (dtype, iso)
+        # a cube around a brick (8-bit codes) may hold iso where a brick within its
+        # radius does: only then may the kernel not leap it
+        b = codes.byte_shift
+        for r, w in zip(NEAR_RADII, cubes):
+            near = np.zeros_like(truth)
+            for k, j, i in np.argwhere(truth):
+                near[max(k - r, 0):k + r + 1, max(j - r, 0):j + r + 1,
+                     max(i - r, 0):i + r + 1] = True
+            cube = ((w & np.uint64(0xFF)) <= (q_lo >> b)) & ((w >> np.uint64(8)) >= (q_hi >> b))
+            assert np.all(cube[near]), (dtype, iso, r)
+            leapt += int((~cube).sum())
+    assert leapt > 0                                 # the cubes do leap somewhere
 
 
 def test02_dilate_and_coarsen_brute_force():

@@ -15,9 +15,10 @@ brick, and far fewer loop iterations than stepping brick by brick.
 
 That rebuild is proportional to the number of bricks: ~0.2 s for the 16.7 M bricks of
 a 512^3 volume. Above :data:`TWO_LEVEL_BRICKS` bricks (``levels="auto"``) the
-traversal uses two levels instead (:class:`TwoLevel`): the fine bricks' bounds, and
-those of the 3^3 bricks around each, become iso-independent 16-bit codes compared with
-the iso-value's codes in the kernel (:func:`two_level_words`, one uint64 gather), and
+traversal uses two levels instead (:class:`TwoLevel`): the fine bricks' bounds (and
+those of the 3^3 and 7^3 bricks around each) become iso-independent 16-bit (8-bit)
+codes compared with the iso-value's codes in the kernel (:func:`two_level_words`, one
+uint64 gather), and
 only a coarse level of ``coarse``^3-cell bricks (<= 64 per axis, :func:`coarse_size`)
 keeps the per-iso Chebyshev distance. The clip box is found coarse bricks first
 (:func:`clip_box`), the same box as the flat scan.
@@ -354,6 +355,7 @@ class BoundCodes:
     offset: float
     step: float
     margin: int
+    byte_shift: int = 8      # 8-bit codes: the 16-bit ones >> this (byte_codes)
 
     def iso_codes(self, iso: float) -> tuple[int, int]:
         """``(q_lo, q_hi)``: a brick whose ``[min, max]`` holds ``iso`` has min code
@@ -369,8 +371,9 @@ def bound_codes(lo: float, hi: float, integer: bool) -> BoundCodes:
     """The :class:`BoundCodes` of samples in ``[lo, hi]`` (``integer``: integer
     samples, coded exactly where they span at most 65536 values)."""
     if integer and hi - lo <= CODE_MAX:
-        return BoundCodes(lo, 1.0, 0)
-    return BoundCodes(lo, (hi - lo) / CODE_MAX if hi > lo else 1.0, 1)
+        top = int(hi - lo)                      # the largest code
+        return BoundCodes(lo, 1.0, 0, max(top.bit_length() - 8, 0))
+    return BoundCodes(lo, (hi - lo) / CODE_MAX if hi > lo else 1.0, 1, 8)
 
 
 def brick_codes(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes) -> np.ndarray:
@@ -411,29 +414,46 @@ def dilate_minmax(mins: np.ndarray, maxs: np.ndarray, radius: int):
     return out[0], out[1]
 
 
-# Fine bricks around a fine brick whose bounds the two-level word also holds (TwoLevel)
-NEAR_RADIUS = 1
+# Radii, in fine bricks, of the two cubes around a fine brick whose bounds its
+# two-level word also holds (TwoLevel): an empty cube of 2r + 1 bricks is leapt at once
+NEAR_RADII = (1, 3)
 # Brick planes (Z) coded at a time by two_level_words (bounds its temporaries)
 SLAB = 16
 
 
+def byte_codes(words: np.ndarray, shift: int) -> np.ndarray:
+    """The 16-bit code pairs of :func:`brick_codes` words as 8-bit ones (uint16: min
+    in the low byte, rounded down; max in the high byte, rounded up, at most 255):
+    code ``c`` stands for the 16-bit codes ``[c << shift, (c + 1) << shift)``
+    (``shift``: :attr:`BoundCodes.byte_shift`, so that the codes in use fit a byte),
+    still a conservative bound."""
+    q_min = (words & CODE_MAX) >> shift
+    q_max = np.minimum(((words >> 16) + ((1 << shift) - 1)) >> shift, 255)
+    return (q_min | (q_max << 8)).astype(np.uint16)
+
+
 def two_level_words(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes,
-                    radius: int = None) -> np.ndarray:
-    """The fine words of :class:`TwoLevel`, flat uint64 in (Z, Y, X) order: the low 32
-    bits the codes of the brick's own (min, max), the high 32 those of the cube of
-    ``2 radius + 1`` bricks around it (:func:`dilate_minmax`). A slab of
-    :data:`SLAB` brick planes at a time (with ``radius`` planes of halo)."""
-    radius = NEAR_RADIUS if radius is None else radius
+                    radii=NEAR_RADII) -> np.ndarray:
+    """The fine words of :class:`TwoLevel`, flat uint64 in (Z, Y, X) order: bits 0-31
+    the 16-bit codes of the brick's own (min, max) (:func:`brick_codes`), bits 32-47
+    and 48-63 the 8-bit codes (:func:`byte_codes`) of the (min, max) over the cubes of
+    ``2 r + 1`` bricks around it for the two radii ``r`` (:func:`dilate_minmax`). A
+    slab of :data:`SLAB` brick planes at a time (with the larger radius of halo)."""
+    r1, r2 = radii
     nz = mins.shape[0]
     plane = mins[0].size
     words = np.empty(mins.size, np.uint64)
     for z0 in range(0, nz, SLAB):
         z1 = min(z0 + SLAB, nz)
-        h0, h1 = max(z0 - radius, 0), min(z1 + radius, nz)
-        dmins, dmaxs = dilate_minmax(mins[h0:h1], maxs[h0:h1], radius)
-        near = brick_codes(dmins[z0 - h0:z1 - h0], dmaxs[z0 - h0:z1 - h0], codes)
+        h0, h1 = max(z0 - r2, 0), min(z1 + r2, nz)
+        near = dilate_minmax(mins[h0:h1], maxs[h0:h1], r1)
+        wide = dilate_minmax(*near, r2 - r1)       # the r1 cube grown by r2 - r1
         out = words[z0 * plane:z1 * plane]
-        out[:] = near
+        out[:] = byte_codes(brick_codes(wide[0][z0 - h0:z1 - h0],
+                                        wide[1][z0 - h0:z1 - h0], codes), codes.byte_shift)
+        out <<= np.uint64(16)
+        out |= byte_codes(brick_codes(near[0][z0 - h0:z1 - h0],
+                                      near[1][z0 - h0:z1 - h0], codes), codes.byte_shift)
         out <<= np.uint64(32)
         out |= brick_codes(mins[z0:z1], maxs[z0:z1], codes)
     return words
@@ -444,29 +464,34 @@ class TwoLevel:
     """Skip structure of :class:`Macrocell` at ``levels=2``: a coarse level of
     ``coarse``^3-cell bricks (``coarse_xyz`` per axis) with the per-iso Chebyshev
     distance of :class:`BrickDistance` (uint8, ``distance``), over a fine level of
-    ``brick``^3-cell bricks (``bricks_xyz``) whose bounds are iso-independent 16-bit
-    codes, packed (min, max) in one uint32 word per brick (``words``, built once,
-    :func:`brick_codes`) and compared in the kernel with the opaque ``q_lo``, ``q_hi``
-    of the iso-value (:meth:`BoundCodes.iso_codes`). Only the coarse distances and
-    the two codes change with the iso-value. Flat arrays in (Z, Y, X) order; every
+    ``brick``^3-cell bricks (``bricks_xyz``) whose bounds are iso-independent codes,
+    one uint64 word per brick (``words``, built once, :func:`two_level_words`): the
+    brick's (min, max) in 16-bit codes and those of the cubes of ``2 r + 1`` bricks
+    around it (``radii``) in 8-bit ones, compared in the kernel with the opaque codes
+    of the iso-value (``q_lo``, ``q_hi``: :meth:`BoundCodes.iso_codes`; ``q_lo8``,
+    ``q_hi8`` the same as 8-bit codes). Only the coarse distances and the four codes
+    change with the iso-value. Flat arrays in (Z, Y, X) order; every
     field a dataclass field (see :class:`~isomitsuba.grid.GridStore`)."""
     brick: int
     bricks_xyz: tuple
     coarse: int
     coarse_xyz: tuple
     cells_xyz: tuple
-    radius: int = NEAR_RADIUS
+    radii: tuple = NEAR_RADII
     words: object = None
     distance: object = None
     q_lo: object = None
     q_hi: object = None
+    q_lo8: object = None       # the same as 8-bit codes (byte_codes)
+    q_hi8: object = None
 
     def box(self, idx, iso, active):
         """``(occupied, lo, size)`` for cell ``idx``: where the coarse brick is at
         Chebyshev distance ``D > 0`` from every coarse brick that may hold the
         iso-value, the empty cube of coarse bricks within ``D - 1`` of it (as
         :class:`BrickDistance`); else the cell itself where its fine brick's codes
-        may hold the iso-value, else that fine brick (empty)."""
+        may hold the iso-value, else the larger empty cube of ``2 r + 1`` fine bricks
+        around that brick (``radii``), else the brick alone."""
         cells = mi.Vector3i(self.cells_xyz)
         # ---- Coarse level: the leap over a cube of empty coarse bricks
         cshift = self.coarse.bit_length() - 1
@@ -484,8 +509,12 @@ class TwoLevel:
         w = gather(self.words, b, near, mi.UInt64)
         own, around = mi.UInt32(w & 0xFFFFFFFF), mi.UInt32(w >> 32)
         occupied = near & ((own & CODE_MAX) <= self.q_lo) & ((own >> 16) >= self.q_hi)
-        wide = ((around & CODE_MAX) > self.q_lo) | ((around >> 16) < self.q_hi)
-        r = dr.select(wide, mi.Int32(self.radius), 0)    # empty bricks around m
+        # the cubes around the brick, 8-bit codes: empty where the iso-value's
+        # (rounded down, so never a cube that may hold it) lies outside
+        miss1 = ((around & 0xFF) > self.q_lo8) | (((around >> 8) & 0xFF) < self.q_hi8)
+        miss2 = (((around >> 16) & 0xFF) > self.q_lo8) | ((around >> 24) < self.q_hi8)
+        r1, r2 = self.radii
+        r = dr.select(miss2, mi.Int32(r2), dr.select(miss1, mi.Int32(r1), 0))
         lo = dr.select(far, dr.maximum((mc - (dist - 1)) << cshift, 0),
                        dr.maximum((m - r) << shift, 0))
         hi = dr.select(far, dr.minimum((mc + dist) << cshift, cells),
@@ -494,8 +523,10 @@ class TwoLevel:
                 dr.select(occupied, mi.Vector3i(1), hi - lo))
 
 
-# Two levels where the fine bricks number more than this (levels="auto"): chosen by
-# scripts/bench_scale.py (docs/results-scale.md)
+# Two levels where the fine bricks number more than this (levels="auto"), i.e. above
+# 128^3 at brick 2, so BrainSmall and 128^3 keep one level: measured in
+# docs/results-scale.md ("One level or two"): at 256^3 and 512^3 two levels cost
+# ~10-20 % more CPU per frame and make the iso-value change 10-50x cheaper
 TWO_LEVEL_BRICKS = 2 ** 18
 
 DEFAULT_BRICK = 2      # chosen by scripts/bench_core.py (docs/results-core.md)
@@ -553,7 +584,7 @@ class Macrocell(CellTraversal):
         words = two_level_words(self._mins, self._maxs, self._codes)
         jit = dr.is_jit_v(mi.Float)
         self.skip = TwoLevel(self.brick, self._mins.shape[::-1], coarse,
-                             self._cmins.shape[::-1], cells, NEAR_RADIUS,
+                             self._cmins.shape[::-1], cells, NEAR_RADII,
                              words=dr.copy(mi.UInt64(words)) if jit else words)
         del words
         if jit:
@@ -568,8 +599,9 @@ class Macrocell(CellTraversal):
         dist = empty_distance(self._cmins, self._cmaxs, iso).ravel()
         q_lo, q_hi = self._codes.iso_codes(iso)
         self.skip.distance = dr.copy(mi.UInt8(dist)) if jit else dist
-        self.skip.q_lo = dr.opaque(mi.UInt32, q_lo) if jit else q_lo
-        self.skip.q_hi = dr.opaque(mi.UInt32, q_hi) if jit else q_hi
+        q_lo8, q_hi8 = q_lo >> self._codes.byte_shift, q_hi >> self._codes.byte_shift
+        for key, q in (("q_lo", q_lo), ("q_hi", q_hi), ("q_lo8", q_lo8), ("q_hi8", q_hi8)):
+            setattr(self.skip, key, dr.opaque(mi.UInt32, q) if jit else q)
 
     def describe(self) -> str:
         levels = getattr(self, "two_level", None)
