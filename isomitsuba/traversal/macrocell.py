@@ -16,7 +16,7 @@ brick, and far fewer loop iterations than stepping brick by brick.
 That rebuild is proportional to the number of bricks: ~0.2 s for the 16.7 M bricks of
 a 512^3 volume. Above :data:`TWO_LEVEL_BRICKS` bricks (``levels="auto"``) the
 traversal uses two levels instead (:class:`TwoLevel`): the fine bricks' bounds (and
-those of the 3^3 and 7^3 bricks around each) become iso-independent 16-bit (8-bit)
+those of the 3^3 and 5^3 bricks around each) become iso-independent 16-bit (8-bit)
 codes compared with the iso-value's codes in the kernel (:func:`two_level_words`, one
 uint64 gather), and
 only a coarse level of ``coarse``^3-cell bricks (<= 64 per axis, :func:`coarse_size`)
@@ -416,7 +416,7 @@ def dilate_minmax(mins: np.ndarray, maxs: np.ndarray, radius: int):
 
 # Radii, in fine bricks, of the two cubes around a fine brick whose bounds its
 # two-level word also holds (TwoLevel): an empty cube of 2r + 1 bricks is leapt at once
-NEAR_RADII = (1, 3)
+NEAR_RADII = (1, 2)
 # Brick planes (Z) coded at a time by two_level_words (bounds its temporaries)
 SLAB = 16
 
