@@ -380,10 +380,15 @@ def brick_codes(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes) -> np.nda
     """Per brick of ``mins``, ``maxs`` (float32, any shape) one uint32 word, flat: the
     min code (rounded down, :class:`BoundCodes`) in the low 16 bits, the max code
     (rounded up) in the high ones."""
-    inv = np.float32(1.0 / codes.step)
     off = np.float32(codes.offset)
-    q_min = np.floor((mins.ravel() - off) * inv)
-    q_max = np.ceil((maxs.ravel() - off) * inv)
+    if codes.step == 1.0 and not codes.margin:
+        # integer samples: the codes are exact, no rounding to do
+        q_min = mins.ravel() - off
+        q_max = maxs.ravel() - off
+    else:
+        inv = np.float32(1.0 / codes.step)
+        q_min = np.floor((mins.ravel() - off) * inv)
+        q_max = np.ceil((maxs.ravel() - off) * inv)
     if codes.margin:
         q_min -= codes.margin
         q_max += codes.margin
@@ -421,41 +426,47 @@ NEAR_RADII = (1, 2)
 SLAB = 16
 
 
-def byte_codes(words: np.ndarray, shift: int) -> np.ndarray:
-    """The 16-bit code pairs of :func:`brick_codes` words as 8-bit ones (uint16: min
-    in the low byte, rounded down; max in the high byte, rounded up, at most 255):
-    code ``c`` stands for the 16-bit codes ``[c << shift, (c + 1) << shift)``
-    (``shift``: :attr:`BoundCodes.byte_shift`, so that the codes in use fit a byte),
-    still a conservative bound."""
-    q_min = (words & CODE_MAX) >> shift
-    q_max = np.minimum(((words >> 16) + ((1 << shift) - 1)) >> shift, 255)
-    return (q_min | (q_max << 8)).astype(np.uint16)
+def byte_codes(words: np.ndarray, shift: int) -> tuple[np.ndarray, np.ndarray]:
+    """The 16-bit code pairs of :func:`brick_codes` words as 8-bit ones, ``(min, max)``
+    uint8 arrays: the min rounded down, the max rounded up (at most 255), code ``c``
+    standing for the 16-bit codes ``[c << shift, (c + 1) << shift)`` (``shift``:
+    :attr:`BoundCodes.byte_shift`, so that the codes in use fit a byte); still a
+    conservative bound. Codes are monotone in the values, so the bound of a cube of
+    bricks is the min / max of their codes (:func:`two_level_words` dilates these)."""
+    q_min = ((words & CODE_MAX) >> shift).astype(np.uint8)
+    q_max = np.minimum(((words >> 16) + ((1 << shift) - 1)) >> shift, 255).astype(np.uint8)
+    return q_min, q_max
 
 
 def two_level_words(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes,
                     radii=NEAR_RADII) -> np.ndarray:
     """The fine words of :class:`TwoLevel`, flat uint64 in (Z, Y, X) order: bits 0-31
     the 16-bit codes of the brick's own (min, max) (:func:`brick_codes`), bits 32-47
-    and 48-63 the 8-bit codes (:func:`byte_codes`) of the (min, max) over the cubes of
-    ``2 r + 1`` bricks around it for the two radii ``r`` (:func:`dilate_minmax`). A
-    slab of :data:`SLAB` brick planes at a time (with the larger radius of halo)."""
+    and 48-63 the 8-bit codes (:func:`byte_codes`; min in the low byte) of the (min,
+    max) over the cubes of ``2 r + 1`` bricks around it for the two radii ``r``
+    (:func:`dilate_minmax` on the 8-bit codes). A slab of :data:`SLAB` brick planes at
+    a time (with the larger radius of halo); little-endian words, as the grid store's."""
     r1, r2 = radii
     nz = mins.shape[0]
     plane = mins[0].size
     words = np.empty(mins.size, np.uint64)
+    halves = words.view(np.uint32).reshape(-1, 2)       # (low, high) 32 bits
     for z0 in range(0, nz, SLAB):
         z1 = min(z0 + SLAB, nz)
         h0, h1 = max(z0 - r2, 0), min(z1 + r2, nz)
-        near = dilate_minmax(mins[h0:h1], maxs[h0:h1], r1)
-        wide = dilate_minmax(*near, r2 - r1)       # the r1 cube grown by r2 - r1
-        out = words[z0 * plane:z1 * plane]
-        out[:] = byte_codes(brick_codes(wide[0][z0 - h0:z1 - h0],
-                                        wide[1][z0 - h0:z1 - h0], codes), codes.byte_shift)
-        out <<= np.uint64(16)
-        out |= byte_codes(brick_codes(near[0][z0 - h0:z1 - h0],
-                                      near[1][z0 - h0:z1 - h0], codes), codes.byte_shift)
-        out <<= np.uint64(32)
-        out |= brick_codes(mins[z0:z1], maxs[z0:z1], codes)
+        own = brick_codes(mins[h0:h1], maxs[h0:h1], codes)
+        b_min, b_max = (b.reshape((h1 - h0,) + mins.shape[1:])
+                        for b in byte_codes(own, codes.byte_shift))
+        near = dilate_minmax(b_min, b_max, r1)
+        wide = dilate_minmax(*near, r2 - r1)             # the r1 cube grown by r2 - r1
+        inner = slice(z0 - h0, z1 - h0)
+        high = wide[1][inner].astype(np.uint32)
+        for part in (wide[0], near[1], near[0]):
+            high <<= 8
+            high |= part[inner]
+        rows = slice(z0 * plane, z1 * plane)
+        halves[rows, 0] = own[(z0 - h0) * plane:(z1 - h0) * plane]
+        halves[rows, 1] = high.ravel()
     return words
 
 
