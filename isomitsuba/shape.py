@@ -172,7 +172,8 @@ from .errors import ParameterError, check_choice
 from .shape_props import (INSIDE, METHOD_PARAMETERS, PARAMETERS,  # noqa: F401
                           READER_PARAMETERS, IsoSurfaceArgs, parse_props, to_world_matrix)
 from .traversal import TRAVERSALS, make_traversal  # noqa: F401  (TRAVERSALS: re-export)
-from .traversal.macrocell import DEFAULT_BRICK, MinMaxBricks, clip_box, occupied_box  # noqa: F401
+from .traversal.macrocell import (DEFAULT_BRICK, MinMaxBricks, clip_box,  # noqa: F401
+                                  occupied_box)
 from .volume import Volume
 
 # Brick size of the box that rays are clipped to per iso-value (all traversals alike, so

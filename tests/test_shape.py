@@ -717,8 +717,9 @@ def test17_unknown_parameter(mods):
     # Through the plugin system (Mitsuba wraps it in a RuntimeError) and directly
     with pytest.raises(RuntimeError, match=r'unknown parameter "isovalue".*valid parameters: '
                        r'filename, data, iso, spacing, method, normals, traversal, brick, '
-                       r'depth, factors, step, to_world, inside, eps, iterations, dims, dtype, '
-                       r'byteorder, channel, origin, nan, cap and a nested <bsdf>'):
+                       r'levels, coarse, depth, factors, step, to_world, inside, eps, '
+                       r'iterations, dims, dtype, byteorder, channel, origin, nan, cap and a '
+                       r'nested <bsdf>'):
         load(mi, data=tensor, isovalue=0.5)
     from isomitsuba.errors import ParameterError
     with pytest.raises(ParameterError, match=r'unknown parameter "isovalue".*valid '

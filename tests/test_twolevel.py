@@ -72,7 +72,8 @@ def test01_codes_are_safe_and_exact_for_integers(dtype):
             for k, j, i in np.argwhere(truth):
                 near[max(k - r, 0):k + r + 1, max(j - r, 0):j + r + 1,
                      max(i - r, 0):i + r + 1] = True
-            cube = ((w & np.uint64(0xFF)) <= (q_lo >> b)) & ((w >> np.uint64(8)) >= (q_hi >> b))
+            cube = (((w & np.uint64(0xFF)) <= (q_lo >> b))
+                    & ((w >> np.uint64(8)) >= (q_hi >> b)))
             assert np.all(cube[near]), (dtype, iso, r)
             leapt += int((~cube).sum())
     assert leapt > 0                                 # the cubes do leap somewhere

@@ -148,7 +148,8 @@ def occupied_box(mins: np.ndarray, maxs: np.ndarray, iso: float, brick: int,
 HIER_CLIP_BRICKS = 2 ** 18
 
 
-def clip_box(bricks: "MinMaxBricks", iso: float, brick: int, shape_xyz) -> tuple[list, list]:
+def clip_box(bricks: "MinMaxBricks", iso: float, brick: int,
+             shape_xyz) -> tuple[list, list]:
     """:func:`occupied_box` of the ``brick``-cell bricks of ``bricks``, found through the
     coarse bricks of :func:`coarse_size` where there are many (the same box, at a cost
     proportional to the coarse bricks plus a few fine slabs)."""
