@@ -207,3 +207,43 @@ def test07_brain_images_bit_identical(mi, dr, brain):
             imgs.append(np.array(mi.render(mi.load_dict(sc), seed=0), np.float32))
         assert imgs[0].max() > 0
         assert imgs[0].tobytes() == imgs[1].tobytes(), method
+
+
+SCALAR_CHILD = r"""
+import sys
+import numpy as np
+import isomitsuba
+isomitsuba.set_variant("scalar_rgb")
+import mitsuba as mi
+from isomitsuba.shape import IsoSurface
+from isomitsuba.study.fields import gyroid_ball
+from isomitsuba.traversal import make_traversal
+rng = np.random.default_rng(8)
+for dt in (np.uint16, np.float32):
+    v = gyroid_ball(24, dt)
+    a = IsoSurface(v, iso=100.5, traversal="dda")
+    b = IsoSurface(v, iso=100.5, traversal=make_traversal("macrocell", levels=2))
+    assert b.grid_traversal.two_level
+    hits = 0
+    for i in range(200):
+        o = rng.uniform(-5, 28, 3)
+        d = rng.uniform(0, 23, 3) - o
+        ray = mi.Ray3f(mi.Point3f(*o), mi.Vector3f(*d))
+        ta = a.ray_intersect_preliminary(ray).t
+        tb = b.ray_intersect_preliminary(ray).t
+        assert ta == tb or (np.isinf(ta) and np.isinf(tb)), (dt, i, ta, tb)
+        hits += bool(np.isfinite(ta))
+    assert hits > 100, hits
+print("OK")
+"""
+
+
+@pytest.mark.slow
+def test08_scalar_variant():
+    """Two levels in a scalar variant (one ray at a time, numpy words): the same hits
+    as dda (a fresh interpreter: switching variants would disturb the llvm tests)."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", SCALAR_CHILD], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]

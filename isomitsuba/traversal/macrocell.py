@@ -517,7 +517,7 @@ class TwoLevel:
         bx, by, _ = self.bricks_xyz
         m = idx >> shift
         b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-        near = active & ~far
+        near = active & (dist == 0)
         w = gather(self.words, b, near, mi.UInt64)
         own, around = mi.UInt32(w & 0xFFFFFFFF), mi.UInt32(w >> 32)
         occupied = near & ((own & CODE_MAX) <= self.q_lo) & ((own >> 16) >= self.q_hi)
