@@ -247,3 +247,32 @@ def test08_scalar_variant():
     out = subprocess.run([sys.executable, "-c", SCALAR_CHILD], capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("shape,brick,coarse", [((2, 40, 37), 2, 8), ((3, 3, 3), 2, 4),
+                                                 ((33, 9, 70), 4, 16), ((17, 65, 5), 2, 32)])
+def test09_odd_shapes_bit_identical_to_dda(mi, dr, shape, brick, coarse):
+    """Thin, tiny and uneven grids (one brick along an axis, partial last bricks,
+    coarse bricks larger than the grid), other brick and coarse sizes: the same hits
+    as dda."""
+    from isomitsuba.shape import IsoSurface
+    from isomitsuba.traversal import make_traversal
+    rng = np.random.default_rng(9)
+    z, y, x = (np.indices(shape).astype(np.float32) / np.array(shape)[:, None, None, None])
+    v = (np.sin(7 * x) + np.cos(5 * y) * np.sin(3 * z) + rng.normal(0, 0.2, shape)
+         ).astype(np.float32)
+    n = np.array(shape[::-1], np.float32)
+    o = rng.uniform(-0.3, 1.3, (20000, 3)).astype(np.float32) * n
+    d = (rng.uniform(0, 1, (20000, 3)).astype(np.float32) * n - o)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    a = IsoSurface(v, iso=0.1, traversal="dda")
+    b = IsoSurface(v, iso=0.1, traversal=make_traversal("macrocell", brick=brick,
+                                                        levels=2, coarse=coarse))
+    assert b.grid_traversal.two_level
+    for iso in (0.1, -0.6, 0.9):
+        a.set_iso(iso)
+        b.set_iso(iso)
+        ta = np.array(a.ray_intersect_preliminary(ray).t)
+        tb = np.array(b.ray_intersect_preliminary(ray).t)
+        assert np.isfinite(ta).sum() > 100
+        assert ta.tobytes() == tb.tobytes(), (shape, iso)
