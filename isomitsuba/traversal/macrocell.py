@@ -18,9 +18,8 @@ a 512^3 volume. Above :data:`TWO_LEVEL_BRICKS` bricks (``levels="auto"``) the
 traversal uses two levels instead (:class:`TwoLevel`): the fine bricks' bounds (and
 those of the 3^3 and 5^3 bricks around each) become iso-independent 16-bit (8-bit)
 codes compared with the iso-value's codes in the kernel (:func:`two_level_words`, one
-uint64 gather), and
-only a coarse level of ``coarse``^3-cell bricks (<= 64 per axis, :func:`coarse_size`)
-keeps the per-iso Chebyshev distance. The clip box is found coarse bricks first
+uint64 gather), and only a coarse level of ``coarse``^3-cell bricks (<= 64 per axis,
+:func:`coarse_size`) keeps the per-iso Chebyshev distance. The clip box is found coarse bricks first
 (:func:`clip_box`), the same box as the flat scan.
 
 :class:`Macrocell` is the traversal (``brick`` cells per brick edge, ``levels``,
