@@ -75,6 +75,18 @@ directly (no triangle mesh in between).
      - Cells per brick edge for ``macrocell``, a power of two. The traversal leaps over
        cubes of empty bricks (Chebyshev distance field, rebuilt per iso-value).
        (Default: 2, chosen in ``docs/results-core.md``)
+   * - levels
+     - string
+     - ``macrocell`` only: ``1`` (a Chebyshev distance per brick, rebuilt per
+       iso-value), ``2`` (per brick iso-independent (min, max) codes compared in the
+       kernel, under coarse bricks whose distances alone are rebuilt per iso-value:
+       iso changes in milliseconds at any size) or ``auto`` (two levels above 2^18
+       bricks, i.e. volumes over 128^3 at brick 2). (Default: ``auto``)
+   * - coarse
+     - string
+     - ``macrocell`` with two levels: cells per coarse brick edge, a power of two
+       larger than ``brick``, or ``auto`` (>= 4 ``brick``, at most 64 coarse bricks
+       per axis). (Default: ``auto``)
    * - depth
      - integer
      - ``octree`` only: levels below the root, nodes of 2^depth ... 2 cells. (Default: 4)
@@ -152,15 +164,16 @@ import numpy as np
 
 from . import attach
 from .cell import make_method
-from .grid import (CORNERS, VALUE_EXP, GridStore, pow2_scale, trilinear, upload,
-                   upload_samples)
+from .grid import (CORNERS, VALUE_EXP, GridStore, host_samples, pow2_scale, trilinear,
+                   upload, upload_samples)
 from .normals import make_normals
 from .normals.exact import exact_gradient
 from .errors import ParameterError, check_choice
 from .shape_props import (INSIDE, METHOD_PARAMETERS, PARAMETERS,  # noqa: F401
                           READER_PARAMETERS, IsoSurfaceArgs, parse_props, to_world_matrix)
 from .traversal import TRAVERSALS, make_traversal  # noqa: F401  (TRAVERSALS: re-export)
-from .traversal.macrocell import DEFAULT_BRICK, MinMaxBricks, occupied_box  # noqa: F401
+from .traversal.macrocell import (DEFAULT_BRICK, MinMaxBricks, clip_box,  # noqa: F401
+                                  occupied_box)
 from .volume import Volume
 
 # Brick size of the box that rays are clipped to per iso-value (all traversals alike, so
@@ -257,8 +270,13 @@ class IsoSurface:
         self._value_scale = float(pow2_scale(max(abs(lo), abs(hi)), -VALUE_EXP, VALUE_EXP))
         if self._value_scale != 1.0:
             v = v * np.float32(self._value_scale)
-        extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
+        # ---- One copy of the samples: file (a memory map) or tensor -> the device buffer;
+        # what the CPU builds from them next reads that buffer (zero-copy on LLVM), so
+        # the file's pages are touched once (grid.upload_samples, docs/volumes.md)
         values, dtype = upload_samples(v)
+        host = host_samples(values, dtype, v.shape)
+        v = v if host is None else host
+        extra = {k: upload(a) for k, a in self.normal_estimator.precompute(v).items()}
         grid = GridStore(values=values, shape_xyz=self.volume.shape_xyz, dtype=dtype,
                          **extra)
         # Min-max bricks on the CPU, built per size on first use: the clip box of every
@@ -323,18 +341,18 @@ class IsoSurface:
         """Change the iso-value (must lie strictly inside the data range).
 
         The value is an opaque kernel input, so no kernel is recompiled. Only what the
-        traversal derives from the iso-value is rebuilt (``macrocell``: the per-brick
-        empty-space distances, numpy on the iso-independent min-max bricks, one byte per
-        brick uploaded), and the box of the bricks that may hold the surface, to which
-        rays are clipped.
+        traversal derives from the iso-value is rebuilt (``macrocell``: the empty-space
+        distances, numpy on the iso-independent min-max bricks, one byte per brick
+        uploaded, or per coarse brick with two levels), and the box of the bricks that
+        may hold the surface, to which rays are clipped (coarse bricks first in large
+        volumes: :func:`~isomitsuba.traversal.macrocell.clip_box`).
         """
         self._iso_value = self.volume.check_iso(iso)
         # In the grid store's units (scaled like the samples: _build_grid)
         iso_grid = self._iso_value if self._value_scale == 1.0 else \
             float(np.float32(self._iso_value) * np.float32(self._value_scale))
         self._iso = dr.opaque(mi.Float, iso_grid)
-        lo, hi = occupied_box(*self._bricks(OCCUPIED_BRICK), iso_grid,
-                              OCCUPIED_BRICK, self.volume.shape_xyz)
+        lo, hi = clip_box(self._bricks, iso_grid, OCCUPIED_BRICK, self.volume.shape_xyz)
         if dr.is_jit_v(mi.Float):
             self._occupied = (dr.opaque(mi.Vector3d, lo), dr.opaque(mi.Vector3d, hi))
         else:
