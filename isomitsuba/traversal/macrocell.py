@@ -308,12 +308,36 @@ class MinMaxBricks:
         return self._built[size]
 
 
+def pack_bytes(values: np.ndarray, jit: bool):
+    """The uint8 ``values`` (flat) as the device array the kernel reads with
+    :func:`gather_byte`: four per little-endian UInt32 word (byte ``i % 4`` of word
+    ``i // 4``), one byte per value as before, but a native 32-bit gather instead of a
+    byte gather, which LLVM emits as one scalar load per lane (measured: ~3 % of the
+    frame's kernel on AVX-512, ~4-7 % on AVX2, docs/perf.md). Scalar variants keep the
+    numpy bytes."""
+    values = np.ascontiguousarray(values, dtype=np.uint8).ravel()
+    if not jit:
+        return values
+    pad = (-len(values)) % 4
+    if pad:
+        values = np.concatenate([values, np.zeros(pad, np.uint8)])
+    return dr.copy(mi.UInt32(values.view("<u4")))
+
+
+def gather_byte(words, index, active):
+    """Byte ``index`` of :func:`pack_bytes`'s array, as ``mi.Int32``."""
+    if not dr.is_jit_v(mi.Float):
+        return mi.Int32(gather(words, index, active))
+    word = gather(words, index >> 2, active, mi.UInt32)
+    return mi.Int32((word >> ((index & 3) << 3)) & 0xFF)
+
+
 @dataclass
 class BrickDistance:
     """Skip structure of :class:`Macrocell`: per brick of ``brick``^3 cells (flat in
     (Mz, My, Mx) order over ``bricks_xyz`` = (Mx, My, Mz)), the Chebyshev distance in
-    bricks to the nearest brick that may hold the iso-value (0: this one may), uint8;
-    ``cells_xyz``: cells along X, Y, Z. Every field is a dataclass field (see
+    bricks to the nearest brick that may hold the iso-value (0: this one may), one byte
+    each, four to a UInt32 word (:func:`pack_bytes`); ``cells_xyz``: cells along X, Y, Z. Every field is a dataclass field (see
     :class:`~isomitsuba.grid.GridStore`)."""
     brick: int
     bricks_xyz: tuple
@@ -329,7 +353,7 @@ class BrickDistance:
         bx, by, _ = self.bricks_xyz
         m = idx >> shift
         b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
-        dist = mi.Int32(gather(self.distance, b, active, getattr(mi, "UInt8", None)))
+        dist = gather_byte(self.distance, b, active)
         occupied = dist == 0
         cells = mi.Vector3i(self.cells_xyz)
         lo = dr.maximum((m - (dist - 1)) << shift, 0)
@@ -509,7 +533,7 @@ class TwoLevel:
         cx, cy, _ = self.coarse_xyz
         mc = idx >> cshift
         cb = mi.UInt32(mc.x) + cx * (mi.UInt32(mc.y) + cy * mi.UInt32(mc.z))
-        dist = mi.Int32(gather(self.distance, cb, active, getattr(mi, "UInt8", None)))
+        dist = gather_byte(self.distance, cb, active)
         far = dist > 0
         # ---- Fine level: the brick's codes against the iso-value's (one gather)
         shift = self.brick.bit_length() - 1
@@ -605,11 +629,11 @@ class Macrocell(CellTraversal):
         jit = dr.is_jit_v(mi.Float)
         if not self.two_level:
             dist = empty_distance(self._mins, self._maxs, iso).ravel()
-            self.skip.distance = dr.copy(mi.UInt8(dist)) if jit else dist
+            self.skip.distance = pack_bytes(dist, jit)
             return
         dist = empty_distance(self._cmins, self._cmaxs, iso).ravel()
         q_lo, q_hi = self._codes.iso_codes(iso)
-        self.skip.distance = dr.copy(mi.UInt8(dist)) if jit else dist
+        self.skip.distance = pack_bytes(dist, jit)
         q_lo8, q_hi8 = q_lo >> self._codes.byte_shift, q_hi >> self._codes.byte_shift
         for key, q in (("q_lo", q_lo), ("q_hi", q_hi), ("q_lo8", q_lo8), ("q_hi8", q_hi8)):
             setattr(self.skip, key, dr.opaque(mi.UInt32, q) if jit else q)
