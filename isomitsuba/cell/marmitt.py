@@ -20,7 +20,7 @@ import drjit as dr
 
 from .base import Method
 from .cubic import eval_cubic, eval_cubic_deriv
-from .roots import brackets, secant
+from .roots import brackets, fmax, fmin, secant
 
 
 def _derivative_roots(k, s0, s1):
@@ -29,11 +29,11 @@ def _derivative_roots(k, s0, s1):
     a, b, c, _ = k
     # Scaled to a largest coefficient of 1 (the roots do not change): the discriminant
     # of values around 1e-20 or 1e20 would underflow or overflow float32
-    scale = dr.rcp(dr.maximum(dr.maximum(dr.abs(a), dr.abs(b)), dr.abs(c)))
+    scale = dr.rcp(fmax(fmax(dr.abs(a), dr.abs(b)), dr.abs(c)))
     qa, qb, c = 3 * a * scale, 2 * b * scale, c * scale
     disc = dr.fma(qb, qb, -4 * qa * c)
     # Numerically stable quadratic formula; q == 0 only when qb == disc == 0
-    q = -0.5 * (qb + dr.copysign(dr.sqrt(dr.maximum(disc, 0)), qb))
+    q = -0.5 * (qb + dr.copysign(dr.sqrt(fmax(disc, type(disc)(0))), qb))
     # rcp, not '/': inf/NaN (dropped below) instead of an exception in scalar variants.
     # A linear derivative (qa == 0) needs no special case: then q = -qb, so r2 = c / q
     # is its root, and r1 = q / qa is infinite.
@@ -42,7 +42,7 @@ def _derivative_roots(k, s0, s1):
     valid = disc >= 0
     r1 = dr.select(valid & (r1 > s0) & (r1 < s1), r1, s1)
     r2 = dr.select(valid & (r2 > s0) & (r2 < s1), r2, s1)
-    return dr.minimum(r1, r2), dr.maximum(r1, r2)
+    return fmin(r1, r2), fmax(r1, r2)
 
 
 def bracket(k, s0, s1, f0=None, f1=None):

@@ -43,3 +43,18 @@ def illinois(f, lo, hi, f_lo, f_hi, iterations: int):
         side = dr.select(same_lo, mi.Int32(1), mi.Int32(-1))
         x = dr.select(fx == 0, x, secant(lo, hi, f_lo, f_hi))
     return x
+
+
+def fmin(a, b):
+    """``min(a, b)`` as a compare and a blend. ``dr.minimum`` is LLVM's
+    ``llvm.minimum`` (IEEE 754-2019: NaN propagating, -0 < +0), which x86 has no
+    instruction for: LLVM lowers it to a sequence, which cost ~10 % of the frame's
+    kernel on AVX-512 in the traversal loop (docs/perf.md). Here a NaN in ``b`` is not
+    propagated and ``min(+0, -0)`` is ``+0``: use it only where neither matters (the
+    loop's exits and the cubic's split: images bit-identical)."""
+    return dr.select(b < a, b, a)
+
+
+def fmax(a, b):
+    """``max(a, b)`` as a compare and a blend (see :func:`fmin`)."""
+    return dr.select(b > a, b, a)

@@ -33,6 +33,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..cell.cubic import cubic_coefficients, eval_cubic
+from ..cell.roots import fmax, fmin
 from ..grid import GridStore
 from .base import Traversal
 
@@ -124,7 +125,7 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         # ---- Where the ray leaves the box
         bound = mi.Vector3f(box_lo + dr.select(pos, box_size, mi.Vector3i(0)))
         t_axis = dr.select(d == 0, dr.inf, (bound - o) * inv_d)
-        s_next = dr.minimum(dr.min(t_axis), s_end)
+        s_next = fmin(fmin(fmin(t_axis.x, t_axis.y), t_axis.z), s_end)
 
         # ---- Cell test: bracket the first root of the cell's cubic on [s, s_next].
         # A symbolic `if`: the LLVM backend branches around it for SIMD packets in
@@ -134,7 +135,7 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         if dr.hint(test, exclude=[grid, o, d, iso, bracket, carried, f_in]):
             c = grid.corners(idx, iso, test)
             k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
-            s1 = dr.maximum(s_next - s, 0)
+            s1 = fmax(s_next - s, mi.Float(0))
             # Two cells evaluate their shared face point with different rounding;
             # taking the entry value from the previous cell keeps the signs along the
             # ray consistent, so a root on (or within rounding of) a face is never lost
