@@ -143,7 +143,7 @@ def report(args, vs, r, r_cpu, extra, loads, table) -> str:
              f"- cpu: {cpu_model()}, {cpu_isa()} (the CPU's widest SIMD), "
              f"{os.cpu_count()} CPUs; load average (1 min) at the children's start: "
              f"{min(loads):.2f}-{max(loads):.2f}",
-             f"- command: `{command}`",
+             f"- command: `{command}` at revision {revision()}",
              f"- scene: BrainSmall, iso {args.iso}, {args.res}x{args.res}, 1 spp, "
              f"`isodirect` Phong, shadows off; {len(vs)} views (README view + "
              f"{args.views} orbit views at its distance and elevation); per child and view "
@@ -211,6 +211,19 @@ def report(args, vs, r, r_cpu, extra, loads, table) -> str:
                                  f"({vs[x['worst_view']]['name']})")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def revision() -> str:
+    """The git revision measured (``+ local changes`` where the tree is not clean)."""
+    try:
+        rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True,
+                               text=True).stdout.strip()
+        return f"`{rev}`" + (" + local changes" if dirty else "") if rev else "unknown"
+    except OSError:
+        return "unknown"
 
 
 def views_target(key):
