@@ -209,14 +209,19 @@ def test09_isopath_is_refused(client, tmp_path):
 
 def test10_worker_out_of_memory_is_a_clear_error():
     """A brick far beyond a worker's memory_limit: the nanny kills the worker, the
-    client gets a ClusterError saying what to do (no retries: allowed-failures 0)."""
+    client gets a ClusterError saying what to do (no retries: allowed-failures 0).
+    230 MiB: since the build no longer copies the brick (issue 12, one copy), a 300 MiB
+    worker could survive the build of this 64 MiB brick and die in the trace (once, in
+    a full run under load, the pass pinned to the dead worker then waited past the 300 s
+    test timeout; docs/distributed.md "Faults"); here it dies while building, as the
+    test means."""
     import dask
     import dask.array as da
     from isomitsuba.distributed.composite import render_bricks
     big = da.random.default_rng(0).random((256, 256, 256), dtype=np.float32,
                                           chunks=(128, 256, 256))
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        with connect("local:1", memory_limit="300MiB") as small:
+        with connect("local:1", memory_limit="230MiB") as small:
             with pytest.raises(ClusterError, match=r"a worker died while building or tracing "
                                                    r"a brick \(out of memory\?.*more bricks"):
                 render_bricks(SCENE, (1, 1, 1), cluster=small, volume=big, iso=0.5,

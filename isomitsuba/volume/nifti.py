@@ -11,8 +11,8 @@ world = **RAS+ millimetres**): nibabel's ``get_best_affine()``, i.e. the sform i
 
 Samples: an uncompressed file without scaling is memory-mapped (no copy: the samples
 are read once, by the grid store); ``scl_slope`` / ``scl_inter`` are applied through
-nibabel otherwise (nibabel's rules: a slope of 0 or NaN means none); 8/16/32/64-bit integers and 32/64-bit floats are accepted, RGB and
-complex types refused. Extra dimensions: size-1 axes beyond the third are dropped; one
+nibabel otherwise (nibabel's rules: a slope of 0 or NaN means none); 8/16/32/64-bit
+integers and 32/64-bit floats are accepted, RGB and complex types refused. Extra dimensions: size-1 axes beyond the third are dropped; one
 larger axis (time points, or the vector components of ``intent`` 1007) is a channel
 axis, refused unless ``channel`` selects one entry.
 
