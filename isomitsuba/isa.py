@@ -125,5 +125,8 @@ def apply_env() -> str | None:
     name = os.environ.get(ENV, "").strip().lower()
     if not name or name == _current:
         return None
-    set_llvm_isa(name)
+    try:
+        set_llvm_isa(name)
+    except ParameterError as exc:
+        raise ParameterError(f"{ENV}={name}: {exc}") from None
     return name
