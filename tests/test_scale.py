@@ -84,7 +84,7 @@ def test03_brick_minmax_exact(dtype):
         for b in (1, 2, 4, 8):
             lo, hi = brick_minmax(v, b)
             rlo, rhi = brute_minmax(v, b)
-            assert lo.dtype == np.float32
+            assert lo.dtype == (v.dtype if dtype in ("uint8", "int16") else np.float32)
             assert np.array_equal(lo, rlo) and np.array_equal(hi, rhi), (shape, b)
 
 

@@ -42,15 +42,22 @@ from ..grid import gather
 from .dda import CellTraversal
 
 
+# Sample types whose brick bounds are kept in their own type (brick_minmax)
+INTEGER_BOUNDS = ("uint8", "int8", "uint16", "int16")
+
+
 def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-brick (min, max) of a node grid ``values`` (Z, Y, X).
 
-    Returns two float32 arrays of shape ``(Mz, My, Mx)`` with ``M = ceil(cells / brick)``
-    per axis; a last brick that reaches beyond the last cell takes the nodes there are
-    (as edge padding would). O(samples), vectorized: one axis at a time (Z first, so each
+    Returns two arrays of shape ``(Mz, My, Mx)`` with ``M = ceil(cells / brick)`` per
+    axis; a last brick that reaches beyond the last cell takes the nodes there are (as
+    edge padding would). O(samples), vectorized: one axis at a time (Z first, so each
     pass reads a smaller array), each ``brick`` elementwise min / max of strided views
-    of the samples in their own type (no float32 copy of the volume); float32 at the end, exact for every
-    stored type.
+    of the samples in their own type (no float32 copy of the volume). The bounds keep
+    the samples' type for 8- and 16-bit integers (:data:`INTEGER_BOUNDS`: a quarter /
+    half the memory of float32 bounds, and exact), float32 otherwise (exact for every
+    stored type); compare them with the iso-value, or widen them, never do float
+    arithmetic in their own type.
     """
     if brick < 1:
         raise ValueError(f"brick size must be >= 1, got {brick}")
@@ -58,8 +65,9 @@ def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray
     nz = values.shape[0]
     mz = max(-(-(nz - 1) // brick), 1)
     my, mx = (max(-(-(n - 1) // brick), 1) for n in values.shape[1:])
-    lo = np.empty((mz, my, mx), np.float32)
-    hi = np.empty((mz, my, mx), np.float32)
+    kind = values.dtype if values.dtype.name in INTEGER_BOUNDS else np.float32
+    lo = np.empty((mz, my, mx), kind)
+    hi = np.empty((mz, my, mx), kind)
     # One layer of bricks at a time: the temporaries are a few node planes, not a
     # fraction of the volume
     for k in range(mz):
@@ -401,10 +409,12 @@ def bound_codes(lo: float, hi: float, integer: bool) -> BoundCodes:
 
 
 def brick_codes(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes) -> np.ndarray:
-    """Per brick of ``mins``, ``maxs`` (float32, any shape) one uint32 word, flat: the
-    min code (rounded down, :class:`BoundCodes`) in the low 16 bits, the max code
-    (rounded up) in the high ones."""
+    """Per brick of ``mins``, ``maxs`` (any shape, any type of :func:`brick_minmax`)
+    one uint32 word, flat: the min code (rounded down, :class:`BoundCodes`) in the low
+    16 bits, the max code (rounded up) in the high ones."""
     off = np.float32(codes.offset)
+    mins = np.asarray(mins, np.float32)       # integer bounds: exact in float32
+    maxs = np.asarray(maxs, np.float32)
     if codes.step == 1.0 and not codes.margin:
         # integer samples: the codes are exact, no rounding to do
         q_min = mins.ravel() - off

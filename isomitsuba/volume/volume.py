@@ -42,7 +42,8 @@ from ..errors import ParameterError, VolumeDataError
 
 # Bytes per sample of what the shape builds beside the samples, the larger of the
 # default traversal's two structures (docs/volumes.md, "Acceleration structures"):
-# min-max bricks of 2^3 cells on the CPU (2 float32 per 8 samples: 1) and, with
+# min-max bricks of 2^3 cells on the CPU (2 float32 per 8 samples: 1; 8- and 16-bit
+# integer samples keep their own type, 0.25 / 0.5) and, with
 # macrocell's two levels (volumes above 128^3), one uint64 word of codes per brick on
 # the device (1) and the coarse level (8^3 or 16^3 cells: 0.02); one level instead
 # keeps one distance byte per brick (0.125)
