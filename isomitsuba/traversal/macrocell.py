@@ -345,8 +345,8 @@ class BrickDistance:
     """Skip structure of :class:`Macrocell`: per brick of ``brick``^3 cells (flat in
     (Mz, My, Mx) order over ``bricks_xyz`` = (Mx, My, Mz)), the Chebyshev distance in
     bricks to the nearest brick that may hold the iso-value (0: this one may), one byte
-    each, four to a UInt32 word (:func:`pack_bytes`); ``cells_xyz``: cells along X, Y, Z. Every field is a dataclass field (see
-    :class:`~isomitsuba.grid.GridStore`)."""
+    each, four to a UInt32 word (:func:`pack_bytes`); ``cells_xyz``: cells along X, Y,
+    Z. Every field is a dataclass field (see :class:`~isomitsuba.grid.GridStore`)."""
     brick: int
     bricks_xyz: tuple
     cells_xyz: tuple
