@@ -47,8 +47,9 @@ MESH_NORMALS = "mesh MC, skimage normals"
 
 # sdfgrid / isosurface frame time >= sdf_speedup; isosurface / mesh <= mesh_ratio;
 # p99 depth error <= p99_cells (cells); iso change < iso_change_ms (ms, no compile);
-# fresh first frame < fresh_s (s)
-TARGETS = dict(sdf_speedup=3.5, mesh_ratio=1.5, p99_cells=2e-5, iso_change_ms=10.0,
+# fresh first frame < fresh_s (s). mesh_ratio: issue 12 asks for <= 1.0 on every view and
+# CPU (issue 2's target was 1.5); study.views uses the same two targets over an orbit
+TARGETS = dict(sdf_speedup=3.5, mesh_ratio=1.0, p99_cells=2e-5, iso_change_ms=10.0,
                fresh_s=1.0)
 
 # The peers, in build order: name -> (kind, primary). Kinds: "iso", "sdf", "sdf-instance",
