@@ -31,6 +31,8 @@ traversal that needs them and for the box rays are clipped to.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import drjit as dr
@@ -40,6 +42,22 @@ import numpy as np
 from ..errors import ParameterError
 from ..grid import gather
 from .dda import CellTraversal
+
+
+def for_slabs(fn, n: int, step: int = 1) -> None:
+    """``fn(start, stop)`` over ``[0, n)`` in slabs of ``step``, on this process's CPUs:
+    numpy releases the GIL inside its ufuncs, and the callers' slabs write disjoint
+    parts of their output, so the per-volume builds (O(samples)) use every core."""
+    ranges = [(a, min(a + step, n)) for a in range(0, n, step)]
+    workers = min(len(ranges), len(os.sched_getaffinity(0)) if hasattr(
+        os, "sched_getaffinity") else (os.cpu_count() or 1))
+    if workers <= 1:
+        for a, b in ranges:
+            fn(a, b)
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(lambda r: fn(*r), ranges):    # re-raises a slab's error
+            pass
 
 
 # Sample types whose brick bounds are kept in their own type (brick_minmax)
@@ -68,15 +86,18 @@ def brick_minmax(values: np.ndarray, brick: int) -> tuple[np.ndarray, np.ndarray
     kind = values.dtype if values.dtype.name in INTEGER_BOUNDS else np.float32
     lo = np.empty((mz, my, mx), kind)
     hi = np.empty((mz, my, mx), kind)
-    # One layer of bricks at a time: the temporaries are a few node planes, not a
-    # fraction of the volume
-    for k in range(mz):
-        slab = values[k * brick:min((k + 1) * brick, nz - 1) + 1]
-        for out, op in ((lo, np.minimum), (hi, np.maximum)):
-            plane = op.reduce(slab, axis=0)[None]
-            for axis in (1, 2):
-                plane = _reduce_bricks(plane, axis, brick, op)
-            out[k] = plane[0]
+    # One layer of bricks at a time (one per CPU at once): the temporaries are a few
+    # node planes, not a fraction of the volume
+    def layers(k0, k1):
+        for k in range(k0, k1):
+            slab = values[k * brick:min((k + 1) * brick, nz - 1) + 1]
+            for out, op in ((lo, np.minimum), (hi, np.maximum)):
+                plane = op.reduce(slab, axis=0)[None]
+                for axis in (1, 2):
+                    plane = _reduce_bricks(plane, axis, brick, op)
+                out[k] = plane[0]
+
+    for_slabs(layers, mz, max(1, mz // 64))
     return lo, hi
 
 
@@ -479,14 +500,15 @@ def two_level_words(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes,
     and 48-63 the 8-bit codes (:func:`byte_codes`; min in the low byte) of the (min,
     max) over the cubes of ``2 r + 1`` bricks around it for the two radii ``r``
     (:func:`dilate_minmax` on the 8-bit codes). A slab of :data:`SLAB` brick planes at
-    a time (with the larger radius of halo); little-endian words, as the grid store's."""
+    a time per CPU (with the larger radius of halo; :func:`for_slabs`); little-endian
+    words, as the grid store's."""
     r1, r2 = radii
     nz = mins.shape[0]
     plane = mins[0].size
     words = np.empty(mins.size, np.uint64)
     halves = words.view(np.uint32).reshape(-1, 2)       # (low, high) 32 bits
-    for z0 in range(0, nz, SLAB):
-        z1 = min(z0 + SLAB, nz)
+
+    def slab(z0, z1):
         h0, h1 = max(z0 - r2, 0), min(z1 + r2, nz)
         own = brick_codes(mins[h0:h1], maxs[h0:h1], codes)
         b_min, b_max = (b.reshape((h1 - h0,) + mins.shape[1:])
@@ -501,6 +523,8 @@ def two_level_words(mins: np.ndarray, maxs: np.ndarray, codes: BoundCodes,
         rows = slice(z0 * plane, z1 * plane)
         halves[rows, 0] = own[(z0 - h0) * plane:(z1 - h0) * plane]
         halves[rows, 1] = high.ravel()
+
+    for_slabs(slab, nz, SLAB)
     return words
 
 
