@@ -11,9 +11,11 @@ demo: setup
 	@mkdir -p out
 	$(PYTHON) -m isomitsuba.cli render scenes/brain.xml -o out/brain.exr
 
-# pytest exits with 5 when it collects no tests: that is a failure here, not a pass
+# pytest exits with 5 when it collects no tests: that is a failure here, not a pass.
+# ISOMITSUBA_STRICT_SKIPS: a skipped test fails the run (tests/conftest.py), since the
+# setup installs everything the tests use
 test: setup
-	@$(PYTHON) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	@ISOMITSUBA_STRICT_SKIPS=1 $(PYTHON) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then \
 	    echo "make test: FAILED: pytest collected no tests (exit status 5); expected tests under tests/" >&2; \
 	    exit 1; \

@@ -4,7 +4,9 @@
 #   1. system packages (apt): libllvm19 (Dr.Jit 1.5's LLVM backend needs libLLVM >= 17),
 #      libvolpack1-dev (ships the BrainSmall CT data set), chromium + chromium-driver
 #      (the headless browser of the viewer's tests), and mricron-data (real NIfTI files:
-#      the MNI ch2 template and the AAL atlas, read by the tests of suggested iso-values);
+#      the MNI ch2 template and the AAL atlas, read by the tests of suggested iso-values),
+#      and libllvm15 (bookworm's default, too old for Dr.Jit: tests/test_preflight.py
+#      checks that it is refused with the fix, not loaded);
 #   2. .venv/ with the project installed editable, with its dev and viewer extras;
 #   3. data/brainsmall.den, copied from libvolpack1-dev's examples (or its .deb);
 #   4. a report of the libLLVM Dr.Jit will load (isomitsuba/preflight.py).
@@ -19,7 +21,7 @@ cd "$ROOT"
 PYTHON="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.isomitsuba-bootstrap"
-APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver mricron-data)
+APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver mricron-data libllvm15)
 DEN_NAME="brainsmall.den"
 DEN_DOC_DIR="/usr/share/doc/libvolpack1-dev/examples"
 DEN_DEST="$ROOT/data/$DEN_NAME"

@@ -14,6 +14,12 @@ with arguments: :func:`isomitsuba.study.fields.sample` (a function on the nodes)
 :func:`~isomitsuba.study.fields.ball` (``radius - |p|`` on ``[-1, 1]^3``), Marschner-Lobb
 (:func:`~isomitsuba.study.fields.ml_volume`), :func:`isomitsuba.study.rays.brain_rays`.
 
+**Skips are not passes in CI.** A test that needs something the setup installs (a reader
+library, BrainSmall, mricron-data, libLLVM >= 17, Chromium) skips where it is absent, so
+that a partial development install can still run the rest; with
+``ISOMITSUBA_STRICT_SKIPS=1``, which ``make test`` (the README's command and ``.ci/run``)
+sets, every skip, at collection or in a test, is reported as a failure with its reason.
+
 Tests that start subprocesses or run a whole script or render end to end carry
 ``@pytest.mark.slow``: ``make test-quick`` (``pytest -m "not slow"``) leaves them out,
 ``make test`` runs everything.
@@ -30,6 +36,29 @@ import isomitsuba
 os.environ.setdefault("ISOMITSUBA_MEMORY", str(8 << 30))
 
 VARIANT = "llvm_ad_rgb"
+
+# Set by `make test`: a skip fails the run (see the module doc)
+STRICT_SKIPS = os.environ.get("ISOMITSUBA_STRICT_SKIPS", "") not in ("", "0")
+
+
+def _strict(report):
+    """Turn a skip (not an expected failure) into a failure that keeps its reason."""
+    if STRICT_SKIPS and report.skipped and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+        report.outcome = "failed"
+        report.longrepr = (f"skipped, but ISOMITSUBA_STRICT_SKIPS is set (make test): "
+                           f"{reason}; the setup (scripts/bootstrap.sh) installs what "
+                           f"the tests need")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    _strict((yield).get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    _strict((yield).get_result())
 
 
 @pytest.fixture(scope="module")
