@@ -15,7 +15,12 @@ What it changes, and what not:
   kernels, the ray-generation and shading code around Embree calls) is compiled for
   the named CPU with the named features and ``vector_width`` lanes;
 - **Embree** (the mesh peer, sdfgrid's BVH) is a separate library that picks its own
-  ISA at run time from the CPU: it keeps using AVX-512 on an AVX-512 machine;
+  ISA at run time from the CPU (AVX-512 on an AVX-512 machine), once, when Mitsuba
+  creates its device. A process started with :func:`child_env` (or re-started by
+  :func:`reexec`) caps it too: ``embree_isa.c``, built here on first use with the
+  system's C compiler and preloaded (``LD_PRELOAD``), appends ``max_isa=avx2`` to the
+  configuration Mitsuba gives Embree; :func:`embree_config` reads back what Embree got.
+  Without it (``ISOMITSUBA_LLVM_ISA`` set by hand) Embree keeps the CPU's widest ISA;
 - the code runs on the host CPU: an ``avx2`` kernel on Zen 5 is AVX2 instructions at
   Zen 5's clock and caches, a proxy for an AVX2 CPU, not the same machine.
 
@@ -27,11 +32,20 @@ and in ``~/.drjit``) differs per target (``tests/test_isa.py`` checks this).
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 from .errors import ParameterError
 
 ENV = "ISOMITSUBA_LLVM_ISA"
+EMBREE_ENV = "ISOMITSUBA_EMBREE_CONFIG"      # read by embree_isa.c
+EMBREE_SHIM = Path(__file__).with_name("embree_isa.c")
+# name -> Embree's max_isa (Embree 3's names)
+EMBREE_ISAS = {"avx2": "avx2"}
 
 # name -> (LLVM cpu, LLVM features, lanes). "avx2": Zen 3 (the AVX2 AMD EPYC generation),
 # AVX-512 explicitly off. "native": what Dr.Jit chose at start-up (restored as recorded).
@@ -130,3 +144,87 @@ def apply_env() -> str | None:
     except ParameterError as exc:
         raise ParameterError(f"{ENV}={name}: {exc}") from None
     return name
+
+
+# ------------------------------------------------------------------ Embree ------------
+
+def embree_shim() -> str:
+    """The path of ``embree_isa.c`` compiled (``cc -shared``), built once per version
+    of the source into ``~/.cache/isomitsuba`` (``XDG_CACHE_HOME``)."""
+    source = EMBREE_SHIM.read_bytes()
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "isomitsuba"
+    out = cache / f"embree_isa-{hashlib.sha1(source).hexdigest()[:12]}.so"
+    if out.exists():
+        return str(out)
+    cc = next((c for c in (os.environ.get("CC"), "cc", "gcc") if c and shutil.which(c)), None)
+    if cc is None:
+        raise ParameterError("capping Embree's ISA needs a C compiler (cc / gcc) to build "
+                             f"{EMBREE_SHIM.name}: apt-get install gcc libc6-dev")
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
+    proc = subprocess.run([cc, "-O2", "-shared", "-fPIC", str(EMBREE_SHIM), "-o", str(tmp),
+                           "-ldl"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        raise ParameterError(f"building {EMBREE_SHIM.name} with {cc} failed:\n"
+                             f"{proc.stderr.strip()}")
+    os.replace(tmp, out)           # atomic: concurrent builders leave one complete file
+    return str(out)
+
+
+def child_env(name: str, env: dict | None = None) -> dict:
+    """The environment (a copy of ``env``, default ``os.environ``) of a child process
+    whose Dr.Jit kernels *and* Embree use the ISA ``name`` (``"native"``: both their
+    own choice, the shim and both variables removed)."""
+    env = dict(os.environ if env is None else env)
+    preload = [p for p in env.get("LD_PRELOAD", "").split(":")
+               if p and not Path(p).name.startswith("embree_isa-")]
+    env.pop(ENV, None)
+    env.pop(EMBREE_ENV, None)
+    if name != "native":
+        if name not in ISAS:
+            raise ParameterError(f'Invalid llvm ISA "{name}", must be one of: '
+                                 f'{", ".join(["native", *ISAS])}')
+        env[ENV] = name
+        env[EMBREE_ENV] = f"max_isa={EMBREE_ISAS[name]}"
+        preload.insert(0, embree_shim())
+    if preload:
+        env["LD_PRELOAD"] = ":".join(preload)
+    else:
+        env.pop("LD_PRELOAD", None)
+    return env
+
+
+def embree_config() -> str | None:
+    """The configuration string Embree's device was created with in this process, where
+    the shim is preloaded (``""`` before Mitsuba creates the device: it does so on the
+    first scene); ``None`` without the shim."""
+    try:
+        buf = (ctypes.c_char * 1024).in_dll(ctypes.CDLL(None), "isomitsuba_embree_config")
+    except (ValueError, OSError):
+        return None
+    return buf.value.decode()
+
+
+def describe_embree() -> str:
+    """One line for report headers: Embree's ISA in this process."""
+    config = embree_config()
+    if config is None:
+        return "Embree: the CPU's widest ISA (its own choice; not capped in this process)"
+    caps = [kv.split("=", 1)[1] for kv in config.split(",") if kv.startswith("max_isa=")]
+    if not caps:
+        return f"Embree: not capped (device configuration \"{config}\")"
+    return (f"Embree: capped at {caps[-1].upper()} (device configuration \"{config}\", "
+            f"{EMBREE_SHIM.name} preloaded)")
+
+
+def reexec(name: str) -> None:
+    """Re-start this script (``sys.argv``, so only from a script's own command line)
+    with :func:`child_env` ``(name)`` unless it already runs so; call before Mitsuba is
+    imported. ``"native"`` never re-starts."""
+    if name == "native" or (os.environ.get(ENV) == name and embree_config() is not None):
+        return
+    env = child_env(name)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, *sys.argv], env)

@@ -23,7 +23,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from isomitsuba.isa import ISAS
+from isomitsuba.isa import ISAS, child_env
 from isomitsuba.study.report import export_revision
 
 REPO = Path(__file__).resolve().parent.parent
@@ -99,7 +99,8 @@ def main(argv=None) -> int:
                     p = subprocess.run([sys.executable, "-c", CHILD, tr, args.isa, target],
                                        capture_output=True,
                                        text=True, cwd=trees[rev],
-                                       env=dict(os.environ, PYTHONPATH=str(trees[rev])))
+                                       env=child_env(args.isa, dict(
+                                           os.environ, PYTHONPATH=str(trees[rev]))))
                     if p.returncode:
                         raise SystemExit(f"{rev} {tr}: the child failed:\n{p.stderr[-2000:]}")
                     r = json.loads(p.stdout.strip().splitlines()[-1])

@@ -134,6 +134,14 @@ def child_runner(args):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.isa:
+        # Dr.Jit's kernels and Embree (isomitsuba.isa), before Dr.Jit's backend starts:
+        # this process re-started under the proxy's environment (children inherit it)
+        from isomitsuba.isa import reexec
+        if argv is None:
+            reexec(args.isa)
+        else:                                   # called in-process: Dr.Jit's kernels only
+            os.environ["ISOMITSUBA_LLVM_ISA"] = args.isa
     # The timing children inherit HOME, so they share this process's kernel cache; the
     # fresh-process runs name theirs (the user's, or an empty one)
     user_home = os.environ.get("HOME", str(Path.home()))
@@ -142,8 +150,6 @@ def main(argv=None) -> int:
         private_cache = tempfile.mkdtemp(prefix="bench_core_drjit_")
         os.environ["HOME"] = private_cache      # read by Dr.Jit when it loads (~/.drjit)
 
-    if args.isa:
-        os.environ["ISOMITSUBA_LLVM_ISA"] = args.isa    # before Dr.Jit's backend starts
     import isomitsuba
     from isomitsuba.preflight import find_llvm
     llvm_before = find_llvm().describe()        # how Dr.Jit will find it, before loading

@@ -80,7 +80,8 @@ def child(args) -> int:
     rows = views.time_views(mi, dr, scene, views.orbit(args.views), args.runs, args.warmup,
                             steps_of)
     print_times({"peer": args.time_child, "target": isa.llvm_target(),
-                 "describe": isa.describe(), "rows": rows})
+                 "describe": isa.describe(), "embree": isa.describe_embree(),
+                 "rows": rows})
     return 0
 
 
@@ -90,6 +91,7 @@ def main(argv=None) -> int:
         return child(args)
     import numpy as np
 
+    from isomitsuba import isa
     from isomitsuba.study import views
     from isomitsuba.study.report import replace_section, run_timed_child, table
 
@@ -104,7 +106,7 @@ def main(argv=None) -> int:
     for rnd in range(args.rounds):
         for isa_name in (args.isa if rnd % 2 == 0 else args.isa[::-1]):
             for peer in (args.peer if rnd % 2 == 0 else args.peer[::-1]):
-                env = dict(os.environ, ISOMITSUBA_LLVM_ISA=isa_name)
+                env = isa.child_env(isa_name)      # Dr.Jit's kernels and Embree
                 cmd = [sys.executable, str(Path(__file__).resolve()), "--time-child", peer,
                        "--views", str(args.views), "--runs", str(args.runs),
                        "--warmup", str(args.warmup), "--res", str(args.res),
@@ -115,6 +117,7 @@ def main(argv=None) -> int:
                     times[isa_name][peer][v] += row["times"]
                     cpu[isa_name][peer][v] += row["cpu"]
                 extra[isa_name].setdefault("describe", got["describe"])
+                extra[isa_name].setdefault("embree", {})[peer] = got["embree"]
                 extra[isa_name].setdefault("kernel", {}).setdefault(peer, []).append(
                     [row["kernel_ms"] for row in got["rows"]])
                 if peer == "isosurface":
@@ -151,9 +154,12 @@ def report(args, vs, r, r_cpu, extra, loads, table) -> str:
              f"each median is over {args.rounds * args.runs} frames",
              "- Dr.Jit kernels compiled for: " + "; ".join(
                  f"`--isa {i}`: {extra[i].get('describe', '?')}" for i in args.isa),
-             "- Embree (the mesh; sdfgrid's BVH) picks its ISA from the CPU itself "
-             f"({cpu_isa()} here) under every `--isa`: an `avx2` row is Dr.Jit's kernels in "
-             "AVX2 on this CPU, a proxy for an AVX2 machine, not one.", ""]
+             "- Embree (the mesh; sdfgrid's BVH), as each child reported it: " + "; ".join(
+                 f"`--isa {i}`: " + ", ".join(sorted(set(extra[i].get("embree", {}).values())))
+                 for i in args.isa),
+             "- an `avx2` row runs AVX2 code (Dr.Jit's kernels, and Embree where it says "
+             "capped) on this CPU: a proxy for an AVX2 machine, not one "
+             "(`isomitsuba/isa.py`).", ""]
     for isa_name in args.isa:
         res = r[isa_name]
         med = res["median_ms"]

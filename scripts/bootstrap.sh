@@ -5,8 +5,9 @@
 #      libvolpack1-dev (ships the BrainSmall CT data set), chromium + chromium-driver
 #      (the headless browser of the viewer's tests), and mricron-data (real NIfTI files:
 #      the MNI ch2 template and the AAL atlas, read by the tests of suggested iso-values),
-#      and libllvm15 (bookworm's default, too old for Dr.Jit: tests/test_preflight.py
-#      checks that it is refused with the fix, not loaded);
+#      libllvm15 (bookworm's default, too old for Dr.Jit: tests/test_preflight.py
+#      checks that it is refused with the fix, not loaded), and gcc + libc6-dev (they
+#      build isomitsuba/embree_isa.c, the AVX2 proxy's cap on Embree: isomitsuba/isa.py);
 #   2. .venv/ with the project installed editable, with its dev and viewer extras;
 #   3. data/brainsmall.den, copied from libvolpack1-dev's examples (or its .deb);
 #   4. a report of the libLLVM Dr.Jit will load (isomitsuba/preflight.py).
@@ -21,7 +22,8 @@ cd "$ROOT"
 PYTHON="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 STAMP="$VENV/.isomitsuba-bootstrap"
-APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver mricron-data libllvm15)
+APT_PACKAGES=(libllvm19 libvolpack1-dev chromium chromium-driver mricron-data libllvm15
+              gcc libc6-dev)
 DEN_NAME="brainsmall.den"
 DEN_DOC_DIR="/usr/share/doc/libvolpack1-dev/examples"
 DEN_DEST="$ROOT/data/$DEN_NAME"

@@ -100,7 +100,13 @@ def time_in_child(kind, args):
 def main(argv=None):
     args = parse_args(argv)
     if args.isa:
-        os.environ["ISOMITSUBA_LLVM_ISA"] = args.isa    # the children inherit it
+        # Dr.Jit's kernels and Embree (isomitsuba.isa): this process re-started under
+        # the proxy's environment, which the children inherit
+        from isomitsuba.isa import reexec
+        if argv is None:
+            reexec(args.isa)
+        else:                                   # called in-process: Dr.Jit's kernels only
+            os.environ["ISOMITSUBA_LLVM_ISA"] = args.isa
     if args.time_child:
         return child(args)
     command = " ".join([".venv/bin/python scripts/groundtruth_brain.py"]
@@ -172,8 +178,9 @@ def main(argv=None):
                     ["sdfgrid analytic (128^3, permuted)", f"{t_sdf['build_s']:.2f}", f"{t_sdf['first_ms']:.0f}",
                      " / ".join(", ".join(f"{t:.0f}" for t in r["times"]) for r in res_t["sdf"]),
                      ", ".join(f"{t:.0f}" for t in t_sdf["round_medians"]), f"{ms_:.0f}"]])
-    from isomitsuba.isa import describe
+    from isomitsuba.isa import describe, describe_embree
     kernels = describe()
+    embree = describe_embree()
     title = "" if (args.isa or "native") == "native" else f" (`--isa {args.isa}`)"
     text = f"""## BrainSmall: `isosurface` vs native `sdfgrid`, path traced{title}
 
@@ -181,7 +188,7 @@ Command: `{command}`
 
 Machine: {cpu_model()}, {os.cpu_count()} CPUs, Dr.Jit threads {dr.thread_count()},
 Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}, variant llvm_ad_rgb; Dr.Jit kernels
-compiled for {kernels}; Embree (sdfgrid's BVH) keeps its own ISA choice ({cpu_isa()}).
+compiled for {kernels}; the CPU's widest SIMD {cpu_isa()}; sdfgrid's BVH: {embree}.
 
 Scene: the study placement and camera (`isomitsuba.study.scenes`: `BRAIN_TO_WORLD`, fov {sc.CAMERA['fov']}, origin
 {sc.CAMERA['origin']}), iso {args.iso:g}, point light {sc.LIGHT['position']} intensity

@@ -67,6 +67,7 @@ def test03_script_end_to_end(tmp_path):
     text = out.read_text()
     assert "README view (bench_core camera)" in text and "orbit 1" in text
     assert "isosurface / mesh <= 1.0 on every view" in text
-    assert "Embree" in text
+    assert "`--isa native`: Embree: the CPU's widest ISA" in text
     if len(isas) > 2:
         assert "AVX2, 8 lanes" in text
+        assert "`--isa avx2`: Embree: capped at AVX2" in text     # the whole proxy

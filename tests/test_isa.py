@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +131,73 @@ def test03_bad_name_refused(variant):
     with pytest.raises(ParameterError, match='Invalid llvm ISA "avx3".*native, avx2'):
         isa.set_llvm_isa("avx3")
     assert isa.current() == "native"
+
+
+EMBREE_CHILD = textwrap.dedent(r"""
+    import json
+    import numpy as np
+    import isomitsuba
+    isomitsuba.set_variant("llvm_ad_rgb")
+    import mitsuba as mi
+    from isomitsuba import isa
+    before = isa.embree_config()
+    # A mesh (Embree's triangles) and a sphere (Embree user geometry), 32^2
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "isodirect", "shadows": True},
+        "sensor": {"type": "perspective", "fov": 40, "to_world": mi.ScalarTransform4f().look_at(
+            origin=[0, -6, 2], target=[0, 0, 0], up=[0, 0, 1]),
+            "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 1}},
+        "light": {"type": "point", "position": [3, -4, 5], "intensity": {"type": "rgb", "value": 60.0}},
+        "cube": {"type": "cube", "to_world": mi.ScalarTransform4f().rotate([1, 1, 0], 30)},
+        "ball": {"type": "sphere", "center": [1.6, 0, 0.8], "radius": 0.6}})
+    img = np.array(mi.render(scene))
+    print("RESULT " + json.dumps({"before": before, "after": isa.embree_config(),
+        "describe": isa.describe_embree(), "kernels": isa.describe(), "img": img.ravel().tolist()}))
+""")
+
+
+def run_embree_child(isa_name):
+    from isomitsuba import isa
+    env = isa.child_env(isa_name)
+    proc = subprocess.run([sys.executable, "-c", EMBREE_CHILD], capture_output=True,
+                          text=True, env=env, timeout=600)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:]), env
+    raise AssertionError(f"child failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
+
+
+@pytest.mark.skipif(not AVX2, reason="the CPU has no AVX2")
+def test04_child_env_caps_embree(tmp_path, monkeypatch):
+    """``child_env("avx2")`` preloads the shim built from ``embree_isa.c``: Embree's
+    device gets ``max_isa=avx2`` after Mitsuba's own settings, the process says so, and
+    the mesh and the sphere render as without the cap (the same pixels hit)."""
+    from isomitsuba import isa
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))   # built afresh here
+    capped, env = run_embree_child("avx2")
+    assert env[isa.ENV] == "avx2" and env[isa.EMBREE_ENV] == "max_isa=avx2"
+    assert Path(env["LD_PRELOAD"].split(":")[0]).parent == tmp_path / "cache" / "isomitsuba"
+    assert capped["before"] == ""                      # shim loaded, no device yet
+    assert capped["after"].startswith("threads=") and capped["after"].endswith(",max_isa=avx2")
+    assert capped["describe"].startswith("Embree: capped at AVX2")
+    assert capped["kernels"].startswith("AVX2, 8 lanes")
+    native, env = run_embree_child("native")
+    assert "LD_PRELOAD" not in env or "embree_isa-" not in env["LD_PRELOAD"]
+    assert isa.ENV not in env and isa.EMBREE_ENV not in env
+    assert native["before"] is None and native["after"] is None
+    assert native["describe"].startswith("Embree: the CPU's widest ISA")
+    a, b = np.array(capped["img"]), np.array(native["img"])
+    assert np.count_nonzero(b) > 200
+    assert np.array_equal(a > 0, b > 0)
+    assert np.allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test05_embree_shim_needs_a_compiler(tmp_path, monkeypatch):
+    from isomitsuba import isa
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))      # nothing built there yet
+    monkeypatch.setattr(isa.shutil, "which", lambda name: None)
+    with pytest.raises(ParameterError, match="needs a C compiler.*apt-get install gcc"):
+        isa.child_env("avx2")
+    with pytest.raises(ParameterError, match='Invalid llvm ISA "avx3"'):
+        isa.child_env("avx3")
+    assert isa.embree_config() is None              # not preloaded into the test process

@@ -121,13 +121,19 @@ def machine_info(mi, dr) -> dict:
         "isa": cpu_isa(),
         "simd_width": "{} lanes ({})".format(*simd_width(dr)),
         "drjit_kernels": _kernel_target(),
-        "embree": f"its own ISA choice from the CPU ({cpu_isa()}), whatever Dr.Jit's target",
+        "embree": _embree(),
         "python": platform.python_version(),
         "mitsuba": mi.__version__,
         "drjit": dr.__version__,
         "drjit_threads": dr.thread_count(),
         "llvm": find_llvm().describe(),
     }
+
+
+def _embree() -> str:
+    """Embree's ISA in this process (:func:`isomitsuba.isa.describe_embree`)."""
+    from ..isa import describe_embree
+    return describe_embree()
 
 
 def _kernel_target() -> str:
