@@ -204,6 +204,13 @@ class IsoSurface:
     pointer hits report).
     """
 
+    # What no primal kernel reads: the iso-value as a Python number (kernels read the
+    # opaque ``_iso``) and the ``mi.traverse`` values (read only where gradients are
+    # enabled, isomitsuba.attach; they reach the kernels through set_iso / set_data /
+    # set_to_world): a frozen frame need not record again when they change
+    # (isomitsuba.integrators.frozen)
+    FROZEN_SKIP = ("_iso_value", "parameters")
+
     def __init__(self, volume, *, iso=None, method="marmitt", normals="exact",
                  traversal="macrocell", to_world=None, inside="above"):
         if isinstance(volume, dict) or isinstance(volume, getattr(mi, "Properties", ())):

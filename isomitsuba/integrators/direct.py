@@ -26,6 +26,11 @@
    * - hide_emitters
      - boolean
      - Hide directly visible emitters (environment, area lights). (Default: false)
+   * - freeze
+     - boolean
+     - Replay each frame's recorded kernels instead of tracing them again
+       (``dr.freeze``, :mod:`.frozen`): the same images, ~2 ms less per 512^2 frame.
+       (Default: true)
 
 Phong shading is two-sided (the normal is flipped towards the viewer); its diffuse
 colour is the BSDF's ``eval_diffuse_reflectance``. Light arrives from each emitter's
@@ -48,7 +53,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..errors import check_choice
-from . import bridge
+from . import bridge, frozen
 
 SHADING = ("phong", "bsdf")
 
@@ -64,6 +69,10 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         self.exponent = props.get("exponent", 32.0)
         self.shadows = props.get("shadows", True)
         self.hide_emitters = props.get("hide_emitters", False)
+        self.freeze = props.get("freeze", True)
+
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        return frozen.render(self, scene, sensor, seed, spp, develop, evaluate)
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         surfaces = bridge.isosurfaces(scene)

@@ -158,7 +158,6 @@ class Bench:
         self.progress = progress
         self.volume_path = brainsmall_path()
         self.volume = read_volume(self.volume_path).data.astype(np.float32)   # (Z, Y, X)
-        self.bsdf = mi.load_dict(bsdf_dict())
         self.to_world = transform4f(mi, BRAIN_TO_WORLD)
         self.scenes = {}
         self.mc = None
@@ -216,7 +215,8 @@ class Bench:
         self.marching_cubes()
         d = scene_dict(self.mi, self.res)
         d["mesh"] = make_mesh(self.mi, "mc", self.mc["verts"], self.mc["faces"],
-                              self.mc["normals"] if with_normals else None, self.bsdf)
+                              self.mc["normals"] if with_normals else None,
+                              self.mi.load_dict(bsdf_dict()))
         return self.mi.load_dict(d)
 
     def builder(self, name):
