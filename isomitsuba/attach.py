@@ -54,7 +54,8 @@ def enabled(iso) -> bool:
     inside ``dr.suspend_grad``, i.e. in every primal render)."""
     parameters = getattr(iso, "parameters", None)
     return bool(parameters) and dr.is_diff_v(mi.Float) and any(
-        dr.grad_enabled(v) for v in parameters.values())
+        dr.grad_enabled(v) for v in (parameters["iso"], parameters["to_world"],
+                                     parameters["data"].tensor) if v is not None)
 
 
 def vertex_gradients(values, shape_xyz):
@@ -90,18 +91,27 @@ def attach(iso, ray, si, active):
     grid_to_object = mi.Transform4f(np.array(iso.volume.grid_to_object(), dtype=np.float32))
     to_world = parameters["to_world"] @ grid_to_object
     to_grid = to_world.inverse()
-    data = parameters["data"].array
-    # The attached samples are float32, whatever type the detached store keeps
-    grid = replace(iso._grid, values=data, dtype="float32",
-                   gradients=(vertex_gradients(data, iso.volume.shape_xyz)
-                              if iso.normals == "grid" else iso._grid.gradients))
+    data = parameters["data"].tensor
+    iso_value = parameters["iso"]
+    if data is not None and dr.grad_enabled(data):
+        # Attached samples: the float32 parameter tensor, whatever type the store keeps
+        data = data.array
+        grid = replace(iso._grid, values=data, dtype="float32",
+                       gradients=(vertex_gradients(data, iso.volume.shape_xyz)
+                                  if iso.normals == "grid" else iso._grid.gradients))
+    else:
+        # Detached samples: the store itself, in its own type (no float copy), and the
+        # iso-value in its units (scaled by a power of two like the samples: exact)
+        grid = iso._grid
+        if iso._value_scale != 1.0:
+            iso_value = iso_value * iso._value_scale
     cell = grid.cell_of(si.prim_index)
 
     # ---- Hit point: the root's motion along the fixed ray (implicit function theorem)
     p0 = mi.Point3f(dr.detach(si.p))
     x0 = to_grid @ p0
     u0 = mi.Vector3f(x0) - mi.Vector3f(cell)
-    corners = grid.corners(cell, parameters["iso"], active)
+    corners = grid.corners(cell, iso_value, active)
     f = trilinear(corners, u0)
     slope = dr.dot(dr.detach(mi.Vector3f(exact_gradient(corners, u0))),
                    dr.detach(to_grid) @ mi.Vector3f(ray.d))
@@ -113,7 +123,7 @@ def attach(iso, ray, si, active):
     x = to_grid @ mi.Point3f(si.p)
     u = mi.Vector3f(x) - mi.Vector3f(cell)
     grad = mi.Vector3f(iso.normal_estimator.gradient(grid, cell, u, mi.Vector3f(x),
-                                                     parameters["iso"], active))
+                                                     iso_value, active))
     if iso.inside == "below":
         grad = -grad
     n = dr.normalize(to_world @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))

@@ -127,8 +127,9 @@ def test04_primal_unchanged_by_gradients(mi, dr):
 
 def test05_stored_sample_type_does_not_matter(mi, dr, tmp_path):
     """A uint16 file keeps its samples as uint16 in the grid store (packed two to a
-    word); the attached gradient reads the float32 parameter tensor instead, so it
-    equals the gradient of the same values given as a float32 tensor."""
+    word); the iso-value's attached gradient reads that store (widened exactly, no
+    float copy: isomitsuba.attach), so it equals the gradient of the same values given
+    as a float32 tensor."""
     from isomitsuba.integrators import bridge
     from isomitsuba.study.fields import ball
     values = np.round((ball(N) + 1) * 100).astype(np.uint16)
@@ -152,5 +153,50 @@ def test05_stored_sample_type_does_not_matter(mi, dr, tmp_path):
         params = mi.traverse(s)
         # The iso-value: a data perturbation would replace the store by float32
         grads.append(G.forward_gradient(mi, dr, s, params, G.iso_shift(h=1e-2)))
+        # mi.render(s, params) read a.data: a view that nothing evaluated
+        view = bridge.isosurfaces(s)[0].parameters["data"].tensor
+        assert stored == "float32" or view.array.state != dr.VarState.Evaluated
+    assert np.abs(grads[0]).max() > 0
+    assert np.allclose(grads[0], grads[1], rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("normals", ["exact", "grid"])
+def test06_sample_gradients_of_a_stored_type(mi, dr, tmp_path, normals):
+    """Sample gradients of a uint8 file: ``a.data`` (a widening view of the uint8 store,
+    evaluated only when the gradient render gathers it) takes dr.backward's gradient,
+    equal to that of the same values given as a float32 tensor. Disabling the gradients
+    and updating keeps the uint8 store and releases the float copy."""
+    from isomitsuba.integrators import bridge
+    from isomitsuba.study.fields import ball
+    values = np.round((ball(N) + 1) * 100).astype(np.uint8)
+    np.save(tmp_path / "ball8.npy", values)
+    weights = mi.TensorXf(np.random.default_rng(4).random((24, 24, 3)).astype(np.float32))
+    grads = []
+    for data in ({"filename": str(tmp_path / "ball8.npy")},
+                 {"data": mi.TensorXf(values.astype(np.float32))}):
+        s = mi.load_dict({
+            "type": "scene", "integrator": {"type": "isodirect"},
+            "sensor": {"type": "perspective", "fov": 40,
+                       "to_world": mi.ScalarTransform4f().look_at(
+                           origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
+                       "film": {"type": "hdrfilm", "width": 24, "height": 24,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "stratified", "sample_count": 1,
+                                   "jitter": False}},
+            "light": {"type": "point", "position": [1.5, -3, 2.5], "intensity": 25},
+            "a": {"type": "isosurface", "iso": 120.0, "normals": normals, **data,
+                  "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))}})
+        iso = bridge.isosurfaces(s)[0]
+        params = mi.traverse(s)
+        t = params["a.data"]
+        dr.enable_grad(t)
+        image = mi.render(s, params, seed=0, spp=1)
+        dr.backward(dr.sum(image * weights, axis=None))
+        grads.append(np.array(dr.grad(t)))
+        dr.disable_grad(t)
+        params.update()
+        stored = "uint8" if "filename" in data else "float32"
+        assert iso._grid.dtype == stored
+        assert stored == "float32" or t.array.state != dr.VarState.Evaluated
     assert np.abs(grads[0]).max() > 0
     assert np.allclose(grads[0], grads[1], rtol=1e-5, atol=1e-7)

@@ -135,3 +135,128 @@ def test07_bsdf_through_params(mi):
     ref = scene(mi, a={"bsdf": {"type": "diffuse", "reflectance": {
         "type": "rgb", "value": [0.9, 0.1, 0.1]}}})
     assert np.allclose(render(mi, s), render(mi, ref), atol=1e-6)
+
+
+# ---------------------------------------------------------------- ID.data: no copy until used
+TYPES = ["uint8", "int8", "uint16", "int16", "float16", "float32"]
+
+
+def typed_field(dtype, n=N):
+    """ball(n) scaled into ``dtype``'s range, its extremes included (8 and 16-bit
+    integers: the type's min and max)."""
+    f = ball(n)
+    f = (f - f.min()) / (f.max() - f.min())
+    if np.dtype(dtype).kind in "iu":
+        info = np.iinfo(dtype)
+        return np.round(info.min + f * (float(info.max) - info.min)).astype(dtype)
+    return (f * 1000 - 250).astype(dtype)
+
+
+def file_scene(mi, path, iso):
+    """One iso-surface ``a`` of the samples in ``path`` (memory-mapped: stored in their
+    own type), seen by a small camera."""
+    n = np.load(path, mmap_mode="r").shape[0]
+    return mi.load_dict({
+        "type": "scene", "integrator": {"type": "isodirect"},
+        "sensor": {"type": "perspective", "fov": 45,
+                   "to_world": mi.ScalarTransform4f().look_at(
+                       origin=[0, -6, 1], target=[0, 0, 0], up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 24,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": 1}},
+        "light": {"type": "point", "position": [1, -4, 3], "intensity": 40},
+        "a": {"type": "isosurface", "filename": str(path), "iso": iso,
+              "to_world": place(mi, n=n)}})
+
+
+def isosurface(s):
+    from isomitsuba.integrators import bridge
+    return bridge.isosurfaces(s)[0]
+
+
+def rss_mib():
+    import os
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "uint16"])
+def test08_traverse_makes_no_float_copy(mi, dr, tmp_path, dtype):
+    """mi.traverse, an iso-value update and printing the parameters of a 256^3 volume
+    (its float32 copy: 64 MiB) hold no float copy: ``a.data`` is made on first use.
+    Measured: +80 MiB (uint8) / +96 MiB (uint16) RSS before, +0 now."""
+    import gc
+    n = 256
+    path = tmp_path / "v.npy"
+    np.save(path, typed_field(dtype, n))
+    s = file_scene(mi, path, iso=float(np.iinfo(dtype).max // 3))
+    iso = isosurface(s)
+    assert iso._grid.dtype == dtype
+    dr.eval()
+    dr.sync_thread()
+    gc.collect()
+    before = rss_mib()
+    params = mi.traverse(s)
+    params["a.iso"] = float(np.iinfo(dtype).max // 2)
+    params.update()
+    listing = repr(params)
+    dr.sync_thread()
+    gc.collect()
+    grown = rss_mib() - before
+    assert grown < 16, f"+{grown:.0f} MiB: a float copy is 64 MiB"
+    assert iso.iso == np.iinfo(dtype).max // 2
+    assert "a.data" in listing and "TensorXf" in listing
+    assert iso.parameters["data"].tensor is None               # nothing made
+
+
+@pytest.mark.parametrize("dtype", TYPES)
+def test09_data_reads_exact_float32(mi, dr, tmp_path, dtype):
+    """params["a.data"] is a float32 TensorXf (Z, Y, X) of the samples, exact for every
+    stored type: a view of the grid store (float32: its very buffer; the others: an
+    unevaluated widening), which params.update() does not evaluate."""
+    data = typed_field(dtype)
+    np.save(tmp_path / "v.npy", data)
+    s = file_scene(mi, tmp_path / "v.npy", iso=float(np.median(data)))
+    iso = isosurface(s)
+    assert iso._grid.dtype == dtype
+    params = mi.traverse(s)
+    t = params["a.data"]
+    assert type(t) is mi.TensorXf and t.shape == data.shape
+    if dtype == "float32":
+        assert t.array.index == iso._grid.values.index          # zero-copy
+    else:
+        assert t.array.state != dr.VarState.Evaluated           # no memory yet
+    params["a.iso"] = float(np.quantile(data, 0.6))
+    params.update()
+    assert params["a.data"] is t
+    assert dtype == "float32" or t.array.state != dr.VarState.Evaluated
+    got = np.array(t)
+    assert got.dtype == np.float32 and np.array_equal(got, data.astype(np.float32))
+    # Evaluated by that read; the next update releases the copy (same object, values)
+    params.update()
+    assert params["a.data"] is t
+    assert dtype == "float32" or t.array.state != dr.VarState.Evaluated
+    assert np.array_equal(np.array(t), data.astype(np.float32))
+
+
+def test10_data_write_applies_and_is_not_kept(mi, dr, tmp_path):
+    """A write to a.data of a uint16 file rebuilds the store (float32 then) and renders
+    as a scene loaded with the written samples; the parameter then views the new store
+    rather than holding the written tensor."""
+    data = typed_field("uint16")
+    np.save(tmp_path / "v.npy", data)
+    s = file_scene(mi, tmp_path / "v.npy", iso=30000.0)
+    params = mi.traverse(s)
+    new = data.astype(np.float32) * 0.8 + 2000
+    written = mi.TensorXf(new)
+    params["a.data"] = written
+    params.update()
+    iso = isosurface(s)
+    assert iso._grid.dtype == "float32"
+    assert np.array_equal(np.array(iso.volume.data), new)
+    np.save(tmp_path / "w.npy", new)
+    assert np.array_equal(render(mi, s), render(mi, file_scene(mi, tmp_path / "w.npy",
+                                                                iso=30000.0)))
+    t = params["a.data"]
+    assert t.array.index == iso._grid.values.index != written.array.index
+    assert np.array_equal(np.array(t), new)
