@@ -125,7 +125,8 @@ default: towards lower values; ``+grad f / |grad f|`` for ``"below"``).
 
 ``mi.traverse(scene)`` lists ``ID.iso``, ``ID.data``, ``ID.to_world`` and the BSDF's
 parameters (``ID``: the shape's id); ``params.update()`` applies them
-(:mod:`isomitsuba.parameters`). In ``llvm_ad_*`` variants they are differentiable:
+(:mod:`isomitsuba.parameters`; ``ID.data`` is made on first use, a float32 view of the
+samples: no copy of the volume until evaluated). In ``llvm_ad_*`` variants they are differentiable:
 ``mi.render(scene, params)`` then ``dr.forward`` / ``dr.backward`` through ``isodirect``,
 ``isopath`` and ``isoaov``; the intersection is detached and the hit point and normal
 re-attached by the implicit function theorem (:mod:`isomitsuba.attach`). **Silhouettes
