@@ -26,6 +26,11 @@ bounce ray to first order with them:
   of attached trilinear samples. Oriented by ``inside`` and placed by the attached
   ``M`` (normals transform by ``M^-T``).
 
+The samples are gathered from the ``ID.data`` tensor (float32) only where gradients
+are enabled on it; otherwise from the grid store in its own type, widened exactly (no
+float copy of the volume for iso-value or placement gradients; the iso-value then in
+the store's units, scaled by the same power of two as the samples).
+
 Primal values are untouched: every attached quantity enters as ``x - detach(x)``, zero
 in value, so renders with gradients enabled are bit-identical to renders without.
 

@@ -27,26 +27,28 @@ placeholder, and the tensor is made on the first ``params["ID.data"]`` read or w
 Mitsuba users expect (``dr.enable_grad`` on it, assign to it), exact for every stored
 type and *viewing* the store:
 
-==========================  ==================================================
-stored samples              ``params["ID.data"]``
-==========================  ==================================================
-float32                     the store's buffer itself: 0 bytes, always
-uint8, int8, uint16, int16, an unevaluated Dr.Jit expression widening the
-float16 (and float32 scaled stored samples: 0 bytes until something evaluates
-by a power of two)          it (``np.array``, printing the values, a
-                            gradient render of it), 4 bytes a sample after
-==========================  ==================================================
+===================================  ============================================
+stored samples                       ``params["ID.data"]``
+===================================  ============================================
+float32                              the store's buffer itself: 0 bytes, always
+uint8, int8, uint16, int16, float16  an unevaluated Dr.Jit expression widening the
+                                     stored samples: 0 bytes until something
+                                     evaluates it (``np.array``, printing the
+                                     values, a gradient render of it), 4 bytes a
+                                     sample after
+===================================  ============================================
 
-``params.update()`` (its ``dr.schedule`` of every value would evaluate the view)
-leaves an unchanged view out, and afterwards points an evaluated one that has no
-gradients enabled back at a fresh view (in place: the same object), releasing the
-float copy. A write is applied by ``set_data`` (the store becomes float32); the
-tensor then views the new store, unless gradients are enabled on it (an optimizer's
-variable stays as it is). ``iso``-value and placement gradients read the store
-itself (:mod:`isomitsuba.attach`), so only gradients of the samples make the float
+(Float32 samples scaled by a power of two, ``IsoSurface._upload_grid``, are widened like
+the integer types.) ``params.update()`` (its ``dr.schedule`` of every value would
+evaluate the view) leaves an unchanged view out, and afterwards points an evaluated one
+that has no gradients enabled back at a fresh view (in place: the same object),
+releasing the float copy. A write is applied by ``set_data`` (the store becomes
+float32); the tensor then views the new store, unless gradients are enabled on it (an
+optimizer's variable stays as it is). ``iso``-value and placement gradients read the
+store itself (:mod:`isomitsuba.attach`), so only gradients of the samples make the float
 copy. Measured (``tests/test_parameters.py`` test08-10): ``mi.traverse`` plus an
-``ID.iso`` update of a 256^3 uint8 / uint16 volume took +80 / +96 MiB RSS before
-(a float copy, and the memory map's pages it read), +0 now.
+``ID.iso`` update of a 256^3 uint8 / uint16 volume took +80 / +96 MiB RSS before (a
+float copy, and the memory map's pages it read), +0 now.
 
 **How, in Mitsuba 3.9.1.** ``mi.traverse`` and ``SceneParameters.update`` are Python
 (``mitsuba/python/util.py``): they call ``node.traverse(callback)`` and

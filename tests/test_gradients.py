@@ -200,3 +200,31 @@ def test06_sample_gradients_of_a_stored_type(mi, dr, tmp_path, normals):
         assert stored == "float32" or t.array.state != dr.VarState.Evaluated
     assert np.abs(grads[0]).max() > 0
     assert np.allclose(grads[0], grads[1], rtol=1e-5, atol=1e-7)
+
+
+def test07_iso_gradient_of_scaled_samples(mi, dr):
+    """Samples beyond float32's comfortable range are stored scaled by a power of two
+    (IsoSurface._upload_grid); the iso-value's attached gradient reads that store with
+    the iso-value scaled alike, so d image / d iso of ``2^40 ball`` is that of ``ball``
+    divided by 2^40."""
+    from isomitsuba.integrators import bridge
+    from isomitsuba.study.fields import ball
+    grads = []
+    for scale in (1.0, 2.0 ** 40):
+        s = mi.load_dict({
+            "type": "scene", "integrator": {"type": "isoaov", "aovs": "dd:depth"},
+            "sensor": {"type": "perspective", "fov": 40,
+                       "to_world": mi.ScalarTransform4f().look_at(
+                           origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
+                       "film": {"type": "hdrfilm", "width": 24, "height": 24,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "stratified", "sample_count": 1,
+                                   "jitter": False}},
+            "a": {"type": "isosurface", "iso": 0.2 * scale,
+                  "data": mi.TensorXf((ball(N) * scale).astype(np.float32)),
+                  "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))}})
+        assert (bridge.isosurfaces(s)[0]._value_scale == 1.0) == (scale == 1.0)
+        params = mi.traverse(s)
+        grads.append(G.forward_gradient(mi, dr, s, params, G.iso_shift()) * scale)
+    assert np.abs(grads[0]).max() > 0
+    assert np.allclose(grads[0], grads[1], rtol=1e-5, atol=1e-7)
