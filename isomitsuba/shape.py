@@ -211,6 +211,9 @@ class IsoSurface:
     # set_to_world): a frozen frame need not record again when they change
     # (isomitsuba.integrators.frozen)
     FROZEN_SKIP = ("_iso_value", "parameters")
+    # Its trace is Dr.Jit operations only, no host round trip, so a frame may be
+    # recorded and replayed (distributed.composite.BrickedSurface asks workers instead)
+    FREEZABLE = True
 
     def __init__(self, volume, *, iso=None, method="marmitt", normals="exact",
                  traversal="macrocell", to_world=None, inside="above"):

@@ -65,30 +65,43 @@ INTEGRATORS = {
 
 @pytest.mark.parametrize("name", list(INTEGRATORS))
 def test01_replays_match_traced_frames(mi, dr, name):
-    # a native cube under the ball: both kinds of shape, occluding each other
-    cube = {"cube": {"type": "cube", "to_world": mi.ScalarTransform4f().translate(
-        [0, 0, -1.6]).scale([2, 2, 0.3])}}
-    scene = mi.load_dict(scene_dict(mi, INTEGRATORS[name], extra=cube))
-    params = mi.traverse(scene)
-    images = [check(mi, scene)]
-    for seed in (1, 2, 3):
-        images.append(check(mi, scene, seed=seed))
-    check(mi, scene, spp=2)
-    # Iso-value changes replay (no new recording) once the first has been recorded
-    params["shape.iso"] = 0.1
-    params.update()
-    check(mi, scene, seed=3)
-    n = recordings(scene)
-    for iso in (0.15, -0.05, 0.2):
-        params["shape.iso"] = iso
-        params.update()
-        images.append(check(mi, scene, seed=3))
-    assert recordings(scene) == n
-    for seed in (4, 5):
-        check(mi, scene, seed=seed)
-    assert recordings(scene) == n
-    # ... and the frames did change
-    assert all(np.abs(a - b).max() > 0 for a, b in zip(images, images[1:]))
+    """A sequence of frames (seeds, samples, iso-values) rendered frozen, then the same
+    sequence traced: the same images; iso-value and seed changes replay once the
+    first change has been recorded (tracing in between frozen frames is avoided here:
+    it may make Dr.Jit record once more)."""
+    # a second iso-surface under the ball: they occlude and shadow each other
+    slab = {"slab": {"type": "isosurface", "data": mi.TensorXf(ball(12, 0.9)), "iso": 0.0,
+                     "to_world": mi.ScalarTransform4f().translate([0, 0, -1.6]).scale(
+                         [2, 2, 0.3]).translate([-1, -1, -1]).scale(2 / 11)}}
+    frames = [(0.0, {}), (0.0, {"seed": 1}), (0.0, {"seed": 2}), (0.0, {"seed": 3}),
+              (0.0, {"spp": 2}), (0.1, {"seed": 3}), (0.15, {"seed": 3}),
+              (-0.05, {"seed": 3}), (0.2, {"seed": 3}), (0.2, {"seed": 4}),
+              (0.05, {"seed": 5})]
+    steady = len(frames)          # from here on: iso-values and seeds only
+    frames += [(0.12, {"seed": 6}), (-0.1, {"seed": 6}), (0.25, {"seed": 7}),
+               (0.0, {"seed": 8})]
+    images = {}
+    for freeze in (True, False):
+        scene = mi.load_dict(scene_dict(mi, dict(INTEGRATORS[name], freeze=freeze),
+                                        extra=slab))
+        params = mi.traverse(scene)
+        counts = []
+        for iso, kw in frames:
+            params["shape.iso"] = iso
+            params.update()
+            images.setdefault(freeze, []).append(np.array(mi.render(scene, **kw)))
+            counts.append(recordings(scene))
+        if freeze:
+            assert scene.integrator()._frozen_refused == {}
+            # Dr.Jit records again while values it took for constants change (the
+            # first two seeds, iso-values: auto_opaque), then replays: no recording
+            # in the steady part
+            assert len(set(counts[steady - 1:])) == 1, counts
+        else:
+            assert counts == [None] * len(frames)
+    for i, (a, b) in enumerate(zip(images[True], images[False])):
+        assert np.array_equal(a, b), f"frame {i}: {frames[i]}"
+    assert all(np.abs(a - b).max() > 0 for a, b in zip(images[True], images[True][1:]))
 
 
 def test02_every_kind_of_change(mi, dr):
@@ -163,7 +176,24 @@ def test04_refused_scene_renders_traced(mi, dr):
     assert np.array_equal(np.array(mi.render(scene, seed=2)), traced(mi, scene, seed=2))
 
 
-def test05_opt_outs(mi, dr, monkeypatch):
+def test05_native_shapes_traced(mi, dr):
+    """Scenes with native shapes are not frozen (integrators/frozen.py's module doc):
+    here an sdfgrid whose grid is replaced."""
+    grid = ball(8, 0.6)
+    sdf = {"sdf": {"type": "sdfgrid", "grid": mi.TensorXf(-grid[..., None]),
+                   "to_world": mi.ScalarTransform4f().translate([0.5, 0, 0])}}
+    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect"}, extra=sdf))
+    params = mi.traverse(scene)
+    first = np.array(mi.render(scene))
+    params["sdf.grid"] = mi.TensorXf(-(grid[..., None] - 0.2))
+    params.update()
+    second = np.array(mi.render(scene))
+    assert recordings(scene) is None
+    assert np.abs(second - first).max() > 0
+    assert np.array_equal(second, traced(mi, scene))
+
+
+def test06_opt_outs(mi, dr, monkeypatch):
     scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "freeze": False}))
     mi.render(scene)
     assert recordings(scene) is None

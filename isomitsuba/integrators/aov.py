@@ -21,8 +21,8 @@
    * - freeze
      - boolean
      - Replay each frame's recorded kernels instead of tracing them again
-       (``dr.freeze``, :mod:`.frozen`): the same images, ~2 ms less per 512^2 frame.
-       (Default: true)
+       (``dr.freeze``, :mod:`.frozen`), in scenes of iso-surfaces only: the same
+       images, less Python per frame. (Default: true)
 
 Like Mitsuba's ``aov`` integrator, the film gets one channel per scalar (``dd.T``,
 ``nn.X``, ``nn.Y``, ``nn.Z``, ...) after R, G, B, A, so an ``hdrfilm`` writes them into

@@ -29,8 +29,8 @@
    * - freeze
      - boolean
      - Replay each frame's recorded kernels instead of tracing them again
-       (``dr.freeze``, :mod:`.frozen`): the same images, ~2 ms less per 512^2 frame.
-       (Default: true)
+       (``dr.freeze``, :mod:`.frozen`), in scenes of iso-surfaces only: the same
+       images, less Python per frame. (Default: true)
 
 Phong shading is two-sided (the normal is flipped towards the viewer); its diffuse
 colour is the BSDF's ``eval_diffuse_reflectance``. Light arrives from each emitter's

@@ -6,7 +6,14 @@ although the kernel itself comes from Dr.Jit's cache: for the default brain scen
 intersection is Python) and ~1.2 ms for a native mesh (``docs/perf.md``). A frozen
 function records the kernels of a call and replays them on later calls with new input
 values, without tracing. :func:`render` does that for ``isodirect``, ``isopath`` and
-``isoaov`` (their ``render``): the same images, bit for bit (``tests/test_frozen.py``).
+``isoaov`` (their ``render``) on scenes whose shapes are all iso-surfaces (with any
+emitters): the same images, bit for bit (``tests/test_frozen.py``). Other scenes are
+traced as before: a replay after a native shape's data changed can crash the process
+(seen with ``sdfgrid``: its grid replaced through ``params.update()``), and which
+native shapes are safe is Mitsuba's to say, not this project's; a distributed
+iso-surface (:class:`~isomitsuba.distributed.composite.BrickedSurface`) asks its
+workers in the middle of the trace, which a recording cannot hold (Dr.Jit aborts).
+Only iso-surface classes that declare ``FREEZABLE`` qualify.
 
 What a replay sees, and what makes Dr.Jit record again:
 
@@ -22,8 +29,8 @@ What a replay sees, and what makes Dr.Jit record again:
   dropped). The first changes of an iso-value, a seed or a camera record once more
   (Dr.Jit makes the values opaque then: ``auto_opaque``), later ones replay.
 
-A frame is rendered the usual way (traced) where freezing cannot apply: scalar
-variants and CUDA ones (untested here), ``develop=False``, AD enabled (Mitsuba's
+A frame is rendered the usual way (traced) where freezing cannot apply: scenes with
+native shapes (above), scalar variants and CUDA ones (untested here), ``develop=False``, AD enabled (Mitsuba's
 ``render_forward`` / ``render_backward`` and direct renders with gradients;
 ``mi.render`` runs its primal pass with AD suspended, so that one is frozen), inside
 another frozen function, with the integrator's ``freeze`` set false or the environment
@@ -37,6 +44,7 @@ then rendered traced from then on, with a log message (Info) saying why.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 
 import drjit as dr
@@ -164,6 +172,8 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     if getattr(integrator, "_frozen_busy", False) or not develop or \
             not mi.variant().startswith("llvm_") or not enabled(integrator) or \
             dr.flag(dr.JitFlag.FreezingScope) or _ad_active() or \
+            not all(getattr(type(getattr(s, "isosurface", None)), "FREEZABLE", False)
+                    for s in scene.shapes()) or \
             id(scene) in integrator.__dict__.setdefault("_frozen_refused", {}):
         integrator._frozen_busy = True
         try:
@@ -174,6 +184,11 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
     if fn is None:
         fn = integrator._frozen_fn = dr.freeze(_record, state_fn=_state, limit=LIMIT,
                                                warn_after=4 * LIMIT)
+    # No garbage collection inside a recording or replay: an old scene freed there
+    # releases host memory it had mapped (a memory-mapped volume) through a host
+    # function, which Dr.Jit cannot record and answers with std::terminate
+    collecting = gc.isenabled()
+    gc.disable()
     try:
         return fn(integrator, scene, sensor, mi.UInt32(seed), int(spp))
     except RuntimeError as exc:
@@ -185,3 +200,6 @@ def render(integrator, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=Tr
                                  f"refused to record it: {reason[:300]}); rendering them "
                                  f"traced")
         return render(integrator, scene, sensor, seed, spp, develop, evaluate)
+    finally:
+        if collecting:
+            gc.enable()

@@ -19,8 +19,8 @@
    * - freeze
      - boolean
      - Replay each frame's recorded kernels instead of tracing them again
-       (``dr.freeze``, :mod:`.frozen`): the same images, ~2 ms less per 512^2 frame.
-       (Default: true)
+       (``dr.freeze``, :mod:`.frozen`), in scenes of iso-surfaces only: the same
+       images, less Python per frame. (Default: true)
 
 The same estimator as Mitsuba's ``path`` integrator: emitter sampling and BSDF
 sampling combined by multiple importance sampling (power heuristic), Russian roulette
