@@ -560,7 +560,8 @@ class IsoSurface:
         """Field gradient (grid units) at the hit by the chosen normal estimator, where
         ``active`` (a symbolic `if`: packets without a hit skip the gathers)."""
         grad = mi.Vector3f(0)
-        if active:
+        # Read-only inputs excluded from the `if`'s state (see Method.place_found)
+        if dr.hint(active, exclude=[self, cell, u, p_grid]):
             grad = mi.Vector3f(self.normal_estimator.gradient(self._grid, cell, u, p_grid,
                                                               self._iso, active))
         return grad

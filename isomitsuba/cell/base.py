@@ -84,7 +84,10 @@ class Method:
         """:meth:`place_in_cell` where ``found``, 0 elsewhere: a symbolic ``if``, so SIMD
         packets without a hit (background) skip the refinement."""
         sigma = mi.Float(0)
-        if found:
+        # Only `sigma` is written: the read-only inputs are excluded from the `if`'s
+        # state, which @dr.syntax would otherwise pass through dr.if_stmt (~80 us of
+        # tracing per frame, most of it for the grid store)
+        if dr.hint(found, exclude=[self, grid, cell, s_cell, lo, hi, o_e64, d64, d, iso]):
             sigma = self.place_in_cell(grid, cell, s_cell, lo, hi, found, o_e64, d64, d,
                                        iso)
         return sigma
