@@ -132,7 +132,8 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         # which no lane tests a cell (all leap), which is most packets in empty space
         test = active & occupied
         hit, b_lo, b_hi, f1 = mi.Bool(False), mi.Float(0), mi.Float(0), mi.Float(0)
-        if dr.hint(test, exclude=[grid, o, d, iso, bracket, carried, f_in]):
+        if dr.hint(test, exclude=[grid, o, d, iso, bracket, carried, f_in, idx, s, s_next,
+                                  test]):
             c = grid.corners(idx, iso, test)
             k = cubic_coefficients(c, local_origin(o, d, s, idx), d)
             s1 = fmax(s_next - s, mi.Float(0))
