@@ -489,6 +489,19 @@ class IsoSurface:
         """Surface interaction at the preliminary hit ``pi``; normals point out of the
         inside (to lower values for ``inside="above"``, to higher for ``"below"``)."""
         active = mi.Bool(active) & pi.is_valid()
+        # Without AD unless the ray or the hit carries gradients (a differentiated
+        # camera: the fallback normal and wi follow ray.d): the rest is detached (grid,
+        # placement, the traced hit), and AD-tracked ops cost ~1.7x to trace
+        with dr.suspend_grad(when=not dr.grad_enabled(ray, pi)):
+            si = self._surface_interaction(ray, pi, active)
+        if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
+            si = attach.attach(self, ray, si, active)
+        if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
+            si.p_err = self.hit_error(si, active)
+        return si
+
+    def _surface_interaction(self, ray, pi, active):
+        """:meth:`compute_surface_interaction` before the gradients are attached."""
         o, d = self._grid_ray(ray)
         # t to float64 accuracy (see _trace), so the point lies on the surface
         t64 = mi.Float64(pi.t) + mi.Float64(pi.prim_uv.x)
@@ -518,10 +531,6 @@ class IsoSurface:
         si.prim_index = pi.prim_index
         si.time = ray.time
         si.wavelengths = ray.wavelengths
-        if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
-            si = attach.attach(self, ray, si, active)
-        if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
-            si.p_err = self.hit_error(si, active)
         return si
 
     def hit_error(self, si, active=True):
