@@ -445,13 +445,20 @@ class IsoSurface:
         lo, hi = self._occupied
         if box is not None:
             lo, hi = dr.maximum(box[0], lo), dr.minimum(box[1], hi)
-        inv_d = dr.rcp(d64)
-        t0, t1 = (lo - o64) * inv_d, (hi - o64) * inv_d
-        inside = (o64 >= lo) & (o64 <= hi)
-        t_min = dr.select(d64 == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
-        t_max = dr.select(d64 == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
-        t_near = dr.maximum(dr.max(t_min), 0)
-        t_far = dr.minimum(dr.min(t_max), mi.Float64(ray.maxt) * d_len)
+        # One axis at a time: scalar Dr.Jit ops trace in about half the time of vector
+        # ones (~35 us a frame here), and dr.minimum / maximum give the same result in
+        # any order
+        t_near, t_far = mi.Float64(0), mi.Float64(ray.maxt) * d_len
+        for a in range(3):
+            o_a, d_a, lo_a, hi_a = o64[a], d64[a], lo[a], hi[a]
+            inv_d = dr.rcp(d_a)
+            t0, t1 = (lo_a - o_a) * inv_d, (hi_a - o_a) * inv_d
+            # A ray parallel to the slab is inside it everywhere or nowhere
+            flat, inside = d_a == 0, (o_a >= lo_a) & (o_a <= hi_a)
+            t_near = dr.maximum(t_near, dr.select(flat, dr.select(inside, -dr.inf, dr.inf),
+                                                  dr.minimum(t0, t1)))
+            t_far = dr.minimum(t_far, dr.select(flat, dr.select(inside, dr.inf, -dr.inf),
+                                                dr.maximum(t0, t1)))
         active &= t_near <= t_far
 
         # ---- Traverse in float32 from the entry point; the traversal calls the cell
@@ -505,12 +512,13 @@ class IsoSurface:
         o, d = self._grid_ray(ray)
         # t to float64 accuracy (see _trace), so the point lies on the surface
         t64 = mi.Float64(pi.t) + mi.Float64(pi.prim_uv.x)
-        p_grid64 = dr.fma(d, t64, o)
+        # One axis at a time: scalar ops trace faster (see traversal/dda.py)
+        p_grid64 = mi.Point3d(*(dr.fma(d[a], t64, o[a]) for a in range(3)))
         p_grid = mi.Vector3f(p_grid64)
         cell = self._grid.cell_of(pi.prim_index)
-        u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
+        u = mi.Vector3f(*(dr.clip(p_grid[a] - mi.Float(cell[a]), 0, 1) for a in range(3)))
 
-        grad = self._gradient(cell, u, mi.Vector3f(p_grid), active)
+        grad = self._gradient(cell, u, p_grid, active)
         # Out of the inside: down the gradient where values above iso are inside
         if self.inside == "below":
             grad = -grad

@@ -103,7 +103,7 @@ STALLED_DDA = textwrap.dedent("""
     from isomitsuba import shape
     from isomitsuba.traversal import dda
     src = open(dda.__file__).read()
-    good = "exit_x = (t_axis.x <= t_axis.y) & (t_axis.x <= t_axis.z)"
+    good = "exit_x = (tx <= ty) & (tx <= tz)"
     assert src.count(good) == 1, "the DDA exit test moved: update test_bounds.py"
     # dr.syntax reads the function's source from its file: the mutant needs its own
     path = tempfile.mkdtemp() + "/dda_strict_tie.py"

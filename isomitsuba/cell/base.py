@@ -61,13 +61,19 @@ class Method:
         the loop's bracket is used, widened by a few float32 ulps of the largest grid
         coordinate. Other methods refine the loop's bracket on the rebuilt cubic."""
         c = grid.corners(cell, iso, found)
-        origin = mi.Vector3f(dr.fma(d64, mi.Float64(s_cell), o_e64) - mi.Vector3d(cell))
+        # One axis at a time: scalar ops trace faster (see traversal/dda.py)
+        s64 = mi.Float64(s_cell)
+        origin = [mi.Float(dr.fma(d64[a], s64, o_e64[a]) - mi.Float64(cell[a]))
+                  for a in range(3)]
         k = cubic_coefficients(c, origin, d)
         if not self.exact:
             return self.refine(k, lo, hi, 0.0)
         # Local exit of the cell along the unit direction
-        bound = dr.select(d > 0, mi.Vector3f(1), mi.Vector3f(0))
-        s1 = dr.maximum(dr.min(dr.select(d == 0, dr.inf, (bound - origin) * dr.rcp(d))), 0)
+        t = []
+        for a in range(3):
+            bound = dr.select(d[a] > 0, mi.Float(1), mi.Float(0))
+            t.append(dr.select(d[a] == 0, dr.inf, (bound - origin[a]) * dr.rcp(d[a])))
+        s1 = dr.maximum(dr.minimum(dr.minimum(t[0], t[1]), t[2]), 0)
         again, lo2, hi2 = self.bracket(k, mi.Float(0), s1, eval_cubic(k, mi.Float(0)),
                                        eval_cubic(k, s1))
         # Only the same piece counts: at a face root the loop's carried sign can put the

@@ -72,18 +72,26 @@ def step_budget(shape_xyz) -> int:
     return 2 * (sum(n - 1 for n in shape_xyz) + 4) + 8
 
 
+# The loop's helpers work one axis at a time: a scalar Dr.Jit op traces in about half
+# the time of one component of a vector op (a select: a third), and the loop is traced
+# anew every frame; the ops, and so the kernel, are the same
+
+
 def local_origin(o, d, s_cell, cell):
     """The ray point at ``s_cell`` in the local coordinates of ``cell`` ([0, 1]^3)."""
-    return mi.Vector3f(dr.fma(d, s_cell, o) - mi.Vector3f(cell))
+    return mi.Vector3f(*(dr.fma(d[a], s_cell, o[a]) - mi.Float(cell[a]) for a in range(3)))
 
 
 def entry_cell(o, d, cells):
     """The cell that contains the ray just after its entry point ``o``: a coordinate
     exactly on a cell boundary belongs to the cell the ray is heading into."""
-    f = dr.floor(o)
-    idx = mi.Vector3i(f)
-    idx = dr.select((d < 0) & (o == f), idx - 1, idx)
-    return dr.clip(idx, 0, mi.Vector3i(cells) - 1)
+    idx = []
+    for a in range(3):
+        f = dr.floor(o[a])
+        i = mi.Int32(f)
+        i = dr.select((d[a] < 0) & (o[a] == f), i - 1, i)
+        idx.append(dr.clip(i, 0, cells[a] - 1))
+    return mi.Vector3i(*idx)
 
 
 @dr.syntax
@@ -95,7 +103,6 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
     At most ``budget`` iterations (a ``mi.UInt32``, opaque: :func:`step_budget`): a
     lane still walking then ends with no hit and ``exhausted`` set."""
     cells = [n - 1 for n in grid.shape_xyz]
-    n_cells = mi.Vector3i(*cells)
     pos = d > 0
     inv_d = dr.rcp(d)
 
@@ -117,15 +124,18 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
     # @dr.syntax makes it state too and Dr.Jit (OptimizeLoops) traces the body a second
     # time to drop it again, every frame (20 of 32 variables; ~1 ms of a 512^2 frame)
     while dr.hint(active, max_iterations=sum(cells) + 8, label="isosurface_dda",
-                  exclude=[grid, skip, o, d, s_end, iso, bracket, budget, cells, n_cells,
-                           pos, inv_d]):
+                  exclude=[grid, skip, o, d, s_end, iso, bracket, budget, cells, pos,
+                           inv_d]):
         # ---- Which box to look at: the cell, or the empty cube of bricks around it
         occupied, box_lo, box_size = skip.box(idx, iso, active)
 
-        # ---- Where the ray leaves the box
-        bound = mi.Vector3f(box_lo + dr.select(pos, box_size, mi.Vector3i(0)))
-        t_axis = dr.select(d == 0, dr.inf, (bound - o) * inv_d)
-        s_next = fmin(fmin(fmin(t_axis.x, t_axis.y), t_axis.z), s_end)
+        # ---- Where the ray leaves the box (per axis, see local_origin)
+        box_hi = [box_lo[a] + box_size[a] for a in range(3)]
+        t_axis = []
+        for a in range(3):
+            bound = mi.Float(dr.select(pos[a], box_hi[a], box_lo[a]))
+            t_axis.append(dr.select(d[a] == 0, dr.inf, (bound - o[a]) * inv_d[a]))
+        s_next = fmin(fmin(fmin(t_axis[0], t_axis[1]), t_axis[2]), s_end)
 
         # ---- Cell test: bracket the first root of the cell's cubic on [s, s_next].
         # A symbolic `if`: the LLVM backend branches around it for SIMD packets in
@@ -149,26 +159,30 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         hi = dr.select(hit, b_hi, hi)
 
         # ---- Advance to the neighbouring cell (or brick) across the exit face
-        exit_x = (t_axis.x <= t_axis.y) & (t_axis.x <= t_axis.z)
-        exit_y = (t_axis.y < t_axis.x) & (t_axis.y <= t_axis.z)   # ties: x, then y
-        exit_z = (t_axis.z < t_axis.x) & (t_axis.z < t_axis.y)
-        beyond = dr.select(pos, box_lo + box_size, box_lo - 1)
-        inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, s_next, o))),
-                         box_lo, dr.minimum(box_lo + box_size, n_cells) - 1)
-        stay = dr.select(occupied, idx, inside)
-        nxt = mi.Vector3i(dr.select(exit_x, beyond.x, stay.x),
-                          dr.select(exit_y, beyond.y, stay.y),
-                          dr.select(exit_z, beyond.z, stay.z))
+        tx, ty, tz = t_axis
+        exit_x = (tx <= ty) & (tx <= tz)
+        exit_y = (ty < tx) & (ty <= tz)   # ties: x, then y
+        exit_z = (tz < tx) & (tz < ty)
+        exits = (exit_x, exit_y, exit_z)
+        nxt, in_grid = [], mi.Bool(True)
+        for a in range(3):
+            beyond = dr.select(pos[a], box_hi[a], box_lo[a] - 1)
+            inside = dr.clip(mi.Int32(dr.floor(dr.fma(d[a], s_next, o[a]))),
+                             box_lo[a], dr.minimum(box_hi[a], cells[a]) - 1)
+            stay = dr.select(occupied, idx[a], inside)
+            nxt.append(dr.select(exits[a], beyond, stay))
+            in_grid &= (nxt[a] >= 0) & (nxt[a] < cells[a])
+        nxt = mi.Vector3i(*nxt)
         # The walk goes on to `nxt` whatever the cell test says, and the bracketed cell
         # is kept apart: the next iteration's address arithmetic and gathers do not wait
         # for the test (one SIMD packet at a time per thread: the loop's dependency
         # chain is its speed limit), and a lane with a hit leaves the loop anyway
-        cell = dr.select(hit, idx, cell)
+        cell = mi.Vector3i(*(dr.select(hit, idx[a], cell[a]) for a in range(3)))
         s_cell = dr.select(hit, s, s_cell)
         idx, s = nxt, s_next
         f_in, carried = f1, occupied
         steps += 1
-        active &= (hit == False) & (s < s_end) & dr.all((idx >= 0) & (idx < n_cells))  # noqa: E712
+        active &= (hit == False) & (s < s_end) & in_grid  # noqa: E712
         # ---- The step budget: a walk that has not ended by now never will
         exhausted = active & (steps >= budget)
         active &= steps < budget

@@ -380,15 +380,18 @@ class BrickDistance:
         ``D - 1`` of its brick (all empty), clipped to the grid."""
         shift = self.brick.bit_length() - 1
         bx, by, _ = self.bricks_xyz
-        m = idx >> shift
-        b = mi.UInt32(m.x) + bx * (mi.UInt32(m.y) + by * mi.UInt32(m.z))
+        # One axis at a time: scalar ops trace faster (see traversal/dda.py)
+        m = [idx[a] >> shift for a in range(3)]
+        b = mi.UInt32(m[0]) + bx * (mi.UInt32(m[1]) + by * mi.UInt32(m[2]))
         dist = gather_byte(self.distance, b, active)
         occupied = dist == 0
-        cells = mi.Vector3i(self.cells_xyz)
-        lo = dr.maximum((m - (dist - 1)) << shift, 0)
-        hi = dr.minimum((m + dist) << shift, cells)
-        return (occupied, dr.select(occupied, idx, lo),
-                dr.select(occupied, mi.Vector3i(1), hi - lo))
+        box_lo, box_size = [], []
+        for a in range(3):
+            lo = dr.maximum((m[a] - (dist - 1)) << shift, 0)
+            hi = dr.minimum((m[a] + dist) << shift, self.cells_xyz[a])
+            box_lo.append(dr.select(occupied, idx[a], lo))
+            box_size.append(dr.select(occupied, 1, hi - lo))
+        return occupied, mi.Vector3i(*box_lo), mi.Vector3i(*box_size)
 
 
 # ------------------------------------------------------------------ two levels ----------
