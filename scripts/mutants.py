@@ -178,7 +178,7 @@ MUTANTS = [
       "tests/test_bounds.py::test01_budget_is_never_reached_on_correct_steps",
       "the DDA exit tie-break made strict: a tie advances no axis (used to hang)"),
     m("dda-no-budget", TRAV + "dda.py",
-      "        active &= steps < budget\n\n    return Hit(", "\n\n    return Hit(",
+      "        active &= steps < budget\n\n    # Ended by", "\n\n    # Ended by",
       "tests/test_bounds.py -k 'test02 or test03'",
       "the step budget does not end the DDA loop"),
     m("dda-no-carried-entry", TRAV + "dda.py",

@@ -115,7 +115,6 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
     steps = mi.UInt32(0)                  # iterations, for statistics
     f_in = mi.Float(0)                    # field at the entry of `idx`, from the previous cell
     carried = mi.Bool(False)              # f_in is valid (the previous box was a tested cell)
-    exhausted = mi.Bool(False)            # ended by the step budget
     cell = mi.Vector3i(0)                 # the cell of the bracket (where found)
     s_cell = mi.Float(0)                  # ray parameter where the ray enters `cell`
     active = mi.Bool(active)
@@ -184,9 +183,13 @@ def first_cell(grid: GridStore, skip, o, d, s_end, iso, bracket, active, budget)
         steps += 1
         active &= (hit == False) & (s < s_end) & in_grid  # noqa: E712
         # ---- The step budget: a walk that has not ended by now never will
-        exhausted = active & (steps >= budget)
         active &= steps < budget
 
+    # Ended by the budget: no other reason to stop holds (derived here, not carried in
+    # the loop: one state variable fewer)
+    exhausted = ~found & (s < s_end) & (steps >= budget)
+    for a in range(3):
+        exhausted &= (idx[a] >= 0) & (idx[a] < cells[a])
     # Lanes without a hit report where they stopped
     return Hit(found, dr.select(found, cell, idx), dr.select(found, s_cell, s), lo, hi,
                steps, exhausted)
