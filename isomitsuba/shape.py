@@ -437,8 +437,11 @@ class IsoSurface:
         # cells, so cubic coefficients and tolerances do not scale with |d|; a zero
         # (or non-finite) direction is a miss
         d_len = dr.norm(d64)
-        active &= (d_len > 0) & dr.isfinite(d_len) & dr.all(dr.isfinite(o64))
-        d64 = d64 * dr.rcp(d_len)
+        active &= (d_len > 0) & dr.isfinite(d_len)
+        inv_len = dr.rcp(d_len)
+        for a in range(3):          # per axis, as below
+            active &= dr.isfinite(o64[a])
+        d64 = mi.Vector3d(*(d64[a] * inv_len for a in range(3)))
 
         # ---- Clip the ray to the box of the bricks that may hold the surface (float64,
         # once per ray): what lies outside it needs no traversal
@@ -463,7 +466,7 @@ class IsoSurface:
 
         # ---- Traverse in float32 from the entry point; the traversal calls the cell
         # method for the hit (in float64 from the entry)
-        o_e64 = dr.fma(d64, t_near, o64)
+        o_e64 = mi.Vector3d(*(dr.fma(d64[a], t_near, o64[a]) for a in range(3)))
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         s_end = mi.Float(t_far - t_near)
         found, cell, s_hit, steps, exhausted = self.grid_traversal.find(
@@ -522,9 +525,13 @@ class IsoSurface:
         # Out of the inside: down the gradient where values above iso are inside
         if self.inside == "below":
             grad = -grad
-        n = dr.normalize(self._grid_to_world32 @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
-        # A vanishing gradient (flat cell) has no direction: face the ray instead
-        n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))
+        n = self._grid_to_world32 @ mi.Normal3f(-grad[0], -grad[1], -grad[2])
+        # A vanishing gradient (flat cell) has no direction: face the ray instead (per
+        # axis: dr.normalize(v) is v * dr.rsqrt(dr.squared_norm(v)))
+        r_n, r_d = dr.rsqrt(dr.squared_norm(n)), dr.rsqrt(dr.squared_norm(ray.d))
+        n = [n[a] * r_n for a in range(3)]
+        finite = dr.isfinite(n[0]) & dr.isfinite(n[1]) & dr.isfinite(n[2])
+        n = mi.Normal3f(*(dr.select(finite, n[a], -(ray.d[a] * r_d)) for a in range(3)))
 
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.t = dr.select(active, pi.t, dr.inf)

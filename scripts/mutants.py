@@ -267,7 +267,7 @@ MUTANTS = [
       "tests/test_stability.py -k test09",
       "fix #2 undone: the refine bracket widened by a fixed 1e-4 cells"),
     m("direction-unnormalised", "isomitsuba/shape.py",
-      "d64 = d64 * dr.rcp(d_len)", "d64 = d64",
+      "d64 = mi.Vector3d(*(d64[a] * inv_len for a in range(3)))", "d64 = d64",
       "tests/test_stability.py -k test17",
       "fix #6 undone: the loop runs on the unnormalised grid-space direction",
       also=[("t64 = s64 * dr.rcp(d_len)", "t64 = s64"),
