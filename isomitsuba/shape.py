@@ -494,10 +494,17 @@ class IsoSurface:
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
 
+    # Misses of compute_surface_interaction are the escaped ray's interaction (JIT
+    # variants): bridge.ray_intersect then needs no select against one
+    escaped_misses = True
+
     def compute_surface_interaction(self, ray, pi, ray_flags=int(mi.RayFlags.All),
                                     recursion_depth=0, active=True):
         """Surface interaction at the preliminary hit ``pi``; normals point out of the
-        inside (to lower values for ``inside="above"``, to higher for ``"below"``)."""
+        inside (to lower values for ``inside="above"``, to higher for ``"below"``).
+        Where ``pi`` is no hit or ``active`` is off, the interaction is the escaped
+        ray's, as Mitsuba's scene queries return it: ``t = inf``, ``wi = -ray.d``, the
+        ray's time and wavelengths, zeros elsewhere (in JIT variants)."""
         active = mi.Bool(active) & pi.is_valid()
         # Without AD unless the ray or the hit carries gradients (a differentiated
         # camera: the fallback normal and wi follow ray.d): the rest is detached (grid,
@@ -508,6 +515,22 @@ class IsoSurface:
             si = attach.attach(self, ray, si, active)
         if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
             si.p_err = self.hit_error(si, active)
+        if dr.is_jit_v(mi.Float):
+            si = self._escaped_where_missed(si, active)
+        return si
+
+    def _escaped_where_missed(self, si, active):
+        """``si`` with zeros where not ``active`` (``t``, ``wi``, ``time`` and
+        ``wavelengths`` are the escaped ray's there already), per component: scalar ops
+        trace faster (see traversal/dda.py)."""
+        def keep(v):
+            return type(v)(*(dr.select(active, c, 0) for c in v))
+        si.p, si.n, si.uv = keep(si.p), keep(si.n), keep(si.uv)
+        frame = si.sh_frame
+        si.sh_frame = mi.Frame3f(keep(frame.s), keep(frame.t), keep(frame.n))
+        si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t
+        si.shape = dr.select(active, si.shape, self._no_shape)
+        si.prim_index = dr.select(active, si.prim_index, 0)
         return si
 
     def _surface_interaction(self, ray, pi, active):

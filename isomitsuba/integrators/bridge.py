@@ -53,17 +53,25 @@ def ray_intersect(scene, ray, surfaces, active=True, ray_flags=mi.RayFlags.All):
     Scenes of iso-surfaces only skip the native query (their stand-ins are never hit).
     """
     active = mi.Bool(active)
-    if has_native_shapes(scene):
-        si = scene.ray_intersect(ray, ray_flags, mi.Bool(True), active)
-    else:
-        si = _no_hit(ray)
+    si = (scene.ray_intersect(ray, ray_flags, mi.Bool(True), active)
+          if has_native_shapes(scene) else None)
     for surface in surfaces:
+        if si is None and getattr(surface, "escaped_misses", False) and \
+                dr.is_jit_v(mi.Float):
+            # Nothing in front yet, and the surface's misses are escaped rays already
+            # (IsoSurface.compute_surface_interaction): no select against _no_hit,
+            # which costs ~45 field selects of tracing a frame
+            pi = surface.ray_intersect_preliminary(ray, active=active)
+            si = surface.compute_surface_interaction(ray, pi, ray_flags,
+                                                     active=active & pi.is_valid())
+            continue
+        si = _no_hit(ray) if si is None else si
         # Only hits in front of the best one so far count
         pi = surface.ray_intersect_preliminary(clip_ray(ray, si.t), active=active)
         closer = active & pi.is_valid()
         si = dr.select(closer, surface.compute_surface_interaction(ray, pi, ray_flags,
                                                                active=closer), si)
-    return si
+    return _no_hit(ray) if si is None else si
 
 
 def ray_intersect_preliminary(scene, ray, surfaces):
