@@ -19,24 +19,31 @@ from __future__ import annotations
 import drjit as dr
 
 
-def _lerp_poly(p, q, w0, w1):
-    """(1 - w) p + w q for polynomials p, q (coefficient lists, lowest first) and
-    w(s) = w0 + w1 s; returns a polynomial one degree higher."""
-    diff = [qi - pi for pi, qi in zip(p, q)]
-    out = [pi + di * w0 for pi, di in zip(p, diff)] + [0]
-    for n, di in enumerate(diff):
-        out[n + 1] = dr.fma(di, w1, out[n + 1])
-    return out
-
-
 def cubic_coefficients(c, o, d):
-    """Cubic ``(a, b, c, d)`` of the cell interpolant along ``o + s d`` (see module doc)."""
-    # Along x: four linear polynomials e_jk(s), one per (j, k) edge
-    e = [_lerp_poly([c[2 * m]], [c[2 * m + 1]], o[0], d[0]) for m in range(4)]
-    # Along y: two quadratics, then along z: one cubic
-    f = [_lerp_poly(e[2 * k], e[2 * k + 1], o[1], d[1]) for k in range(2)]
-    g = _lerp_poly(f[0], f[1], o[2], d[2])
-    return g[3], g[2], g[1], g[0]
+    """Cubic ``(a, b, c, d)`` of the cell interpolant along ``o + s d`` (see module doc).
+
+    Each step is ``(1 - w) p + w q = p + (q - p) w`` for polynomials ``p``, ``q`` and
+    ``w(s) = o + d s``: the constant part ``p_i + (q_i - p_i) o``, then the ``s`` part
+    fused into the next coefficient. Written out, not as a loop over coefficient lists:
+    it is traced every frame, and the lists cost as much Python time as the ops."""
+    ox, oy, oz = o[0], o[1], o[2]
+    dx, dy, dz = d[0], d[1], d[2]
+    # Along x: four linear polynomials e0 + e1 s, one per (j, k) edge
+    e = []
+    for m in range(4):
+        q = c[2 * m + 1] - c[2 * m]
+        e.append((c[2 * m] + q * ox, dr.fma(q, dx, 0)))
+    # Along y: two quadratics
+    f = []
+    for k in range(2):
+        (p0, p1), (q0, q1) = e[2 * k], e[2 * k + 1]
+        q0, q1 = q0 - p0, q1 - p1
+        f.append((p0 + q0 * oy, dr.fma(q0, dy, p1 + q1 * oy), dr.fma(q1, dy, 0)))
+    # Along z: the cubic
+    (p0, p1, p2), (q0, q1, q2) = f
+    q0, q1, q2 = q0 - p0, q1 - p1, q2 - p2
+    return (dr.fma(q2, dz, 0), dr.fma(q1, dz, p2 + q2 * oz), dr.fma(q0, dz, p1 + q1 * oz),
+            p0 + q0 * oz)
 
 
 def eval_cubic(k, s):
