@@ -448,26 +448,36 @@ class IsoSurface:
         # cells, so cubic coefficients and tolerances do not scale with |d|; a zero
         # (or non-finite) direction is a miss
         d_len = dr.norm(d64)
-        active &= (d_len > 0) & dr.isfinite(d_len) & dr.all(dr.isfinite(o64))
-        d64 = d64 * dr.rcp(d_len)
+        active &= (d_len > 0) & dr.isfinite(d_len)
+        inv_len = dr.rcp(d_len)
+        for a in range(3):          # per axis, as below
+            active &= dr.isfinite(o64[a])
+        d64 = mi.Vector3d(*(d64[a] * inv_len for a in range(3)))
 
         # ---- Clip the ray to the box of the bricks that may hold the surface (float64,
         # once per ray): what lies outside it needs no traversal
         lo, hi = self._occupied
         if box is not None:
             lo, hi = dr.maximum(box[0], lo), dr.minimum(box[1], hi)
-        inv_d = dr.rcp(d64)
-        t0, t1 = (lo - o64) * inv_d, (hi - o64) * inv_d
-        inside = (o64 >= lo) & (o64 <= hi)
-        t_min = dr.select(d64 == 0, dr.select(inside, -dr.inf, dr.inf), dr.minimum(t0, t1))
-        t_max = dr.select(d64 == 0, dr.select(inside, dr.inf, -dr.inf), dr.maximum(t0, t1))
-        t_near = dr.maximum(dr.max(t_min), 0)
-        t_far = dr.minimum(dr.min(t_max), mi.Float64(ray.maxt) * d_len)
+        # One axis at a time: scalar Dr.Jit ops trace in about half the time of vector
+        # ones (~35 us a frame here), and dr.minimum / maximum give the same result in
+        # any order
+        t_near, t_far = mi.Float64(0), mi.Float64(ray.maxt) * d_len
+        for a in range(3):
+            o_a, d_a, lo_a, hi_a = o64[a], d64[a], lo[a], hi[a]
+            inv_d = dr.rcp(d_a)
+            t0, t1 = (lo_a - o_a) * inv_d, (hi_a - o_a) * inv_d
+            # A ray parallel to the slab is inside it everywhere or nowhere
+            flat, inside = d_a == 0, (o_a >= lo_a) & (o_a <= hi_a)
+            t_near = dr.maximum(t_near, dr.select(flat, dr.select(inside, -dr.inf, dr.inf),
+                                                  dr.minimum(t0, t1)))
+            t_far = dr.minimum(t_far, dr.select(flat, dr.select(inside, dr.inf, -dr.inf),
+                                                dr.maximum(t0, t1)))
         active &= t_near <= t_far
 
         # ---- Traverse in float32 from the entry point; the traversal calls the cell
         # method for the hit (in float64 from the entry)
-        o_e64 = dr.fma(d64, t_near, o64)
+        o_e64 = mi.Vector3d(*(dr.fma(d64[a], t_near, o64[a]) for a in range(3)))
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         s_end = mi.Float(t_far - t_near)
         found, cell, s_hit, steps, exhausted = self.grid_traversal.find(
@@ -495,26 +505,67 @@ class IsoSurface:
     def ray_test(self, ray, active=True):
         return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
 
+    # Misses of compute_surface_interaction are the escaped ray's interaction (JIT
+    # variants): bridge.ray_intersect then needs no select against one
+    escaped_misses = True
+
     def compute_surface_interaction(self, ray, pi, ray_flags=int(mi.RayFlags.All),
                                     recursion_depth=0, active=True):
         """Surface interaction at the preliminary hit ``pi``; normals point out of the
-        inside (to lower values for ``inside="above"``, to higher for ``"below"``)."""
+        inside (to lower values for ``inside="above"``, to higher for ``"below"``).
+        Where ``pi`` is no hit or ``active`` is off, the interaction is the escaped
+        ray's, as Mitsuba's scene queries return it: ``t = inf``, ``wi = -ray.d``, the
+        ray's time and wavelengths, zeros elsewhere (in JIT variants)."""
         active = mi.Bool(active) & pi.is_valid()
+        # Without AD unless the ray or the hit carries gradients (a differentiated
+        # camera: the fallback normal and wi follow ray.d): the rest is detached (grid,
+        # placement, the traced hit), and AD-tracked ops cost ~1.7x to trace
+        with dr.suspend_grad(when=not dr.grad_enabled(ray, pi)):
+            si = self._surface_interaction(ray, pi, active)
+        if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
+            si = attach.attach(self, ray, si, active)
+        if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
+            si.p_err = self.hit_error(si, active)
+        if dr.is_jit_v(mi.Float):
+            si = self._escaped_where_missed(si, active)
+        return si
+
+    def _escaped_where_missed(self, si, active):
+        """``si`` with zeros where not ``active`` (``t``, ``wi``, ``time`` and
+        ``wavelengths`` are the escaped ray's there already), per component: scalar ops
+        trace faster (see traversal/dda.py)."""
+        def keep(v):
+            return type(v)(*(dr.select(active, c, 0) for c in v))
+        si.p, si.n, si.uv = keep(si.p), keep(si.n), keep(si.uv)
+        frame = si.sh_frame
+        si.sh_frame = mi.Frame3f(keep(frame.s), keep(frame.t), keep(frame.n))
+        si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t
+        si.shape = dr.select(active, si.shape, self._no_shape)
+        si.prim_index = dr.select(active, si.prim_index, 0)
+        return si
+
+    def _surface_interaction(self, ray, pi, active):
+        """:meth:`compute_surface_interaction` before the gradients are attached."""
         o, d = self._grid_ray(ray)
         # t to float64 accuracy (see _trace), so the point lies on the surface
         t64 = mi.Float64(pi.t) + mi.Float64(pi.prim_uv.x)
-        p_grid64 = dr.fma(d, t64, o)
+        # One axis at a time: scalar ops trace faster (see traversal/dda.py)
+        p_grid64 = mi.Point3d(*(dr.fma(d[a], t64, o[a]) for a in range(3)))
         p_grid = mi.Vector3f(p_grid64)
         cell = self._grid.cell_of(pi.prim_index)
-        u = dr.clip(p_grid - mi.Vector3f(cell), 0, 1)
+        u = mi.Vector3f(*(dr.clip(p_grid[a] - mi.Float(cell[a]), 0, 1) for a in range(3)))
 
-        grad = self._gradient(cell, u, mi.Vector3f(p_grid), active)
+        grad = self._gradient(cell, u, p_grid, active)
         # Out of the inside: down the gradient where values above iso are inside
         if self.inside == "below":
             grad = -grad
-        n = dr.normalize(self._grid_to_world32 @ mi.Normal3f(-grad[0], -grad[1], -grad[2]))
-        # A vanishing gradient (flat cell) has no direction: face the ray instead
-        n = dr.select(dr.all(dr.isfinite(n)), n, -dr.normalize(ray.d))
+        n = self._grid_to_world32 @ mi.Normal3f(-grad[0], -grad[1], -grad[2])
+        # A vanishing gradient (flat cell) has no direction: face the ray instead (per
+        # axis: dr.normalize(v) is v * dr.rsqrt(dr.squared_norm(v)))
+        r_n, r_d = dr.rsqrt(dr.squared_norm(n)), dr.rsqrt(dr.squared_norm(ray.d))
+        n = [n[a] * r_n for a in range(3)]
+        finite = dr.isfinite(n[0]) & dr.isfinite(n[1]) & dr.isfinite(n[2])
+        n = mi.Normal3f(*(dr.select(finite, n[a], -(ray.d[a] * r_d)) for a in range(3)))
 
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.t = dr.select(active, pi.t, dr.inf)
@@ -529,10 +580,6 @@ class IsoSurface:
         si.prim_index = pi.prim_index
         si.time = ray.time
         si.wavelengths = ray.wavelengths
-        if dr.is_diff_v(mi.Float) and attach.enabled(self):   # gradients: isomitsuba.attach
-            si = attach.attach(self, ray, si, active)
-        if hasattr(si, "p_err"):            # Mitsuba after 3.9.1: the hit's error bound
-            si.p_err = self.hit_error(si, active)
         return si
 
     def hit_error(self, si, active=True):
@@ -571,7 +618,8 @@ class IsoSurface:
         """Field gradient (grid units) at the hit by the chosen normal estimator, where
         ``active`` (a symbolic `if`: packets without a hit skip the gathers)."""
         grad = mi.Vector3f(0)
-        if active:
+        # Read-only inputs excluded from the `if`'s state (see Method.place_found)
+        if dr.hint(active, exclude=[self, cell, u, p_grid]):
             grad = mi.Vector3f(self.normal_estimator.gradient(self._grid, cell, u, p_grid,
                                                               self._iso, active))
         return grad
