@@ -73,7 +73,7 @@ def child(args) -> int:
     for i in range(5 + args.runs):
         dr.kernel_history()
         t0 = time.perf_counter()
-        img = render(scene, i)
+        img = render(scene, mi.UInt32(i))     # a Dr.Jit seed: no re-recording per seed
         dr.eval(img)
         dr.sync_thread()
         ms = (time.perf_counter() - t0) * 1e3
