@@ -211,6 +211,9 @@ def describe_embree() -> str:
     config = embree_config()
     if config is None:
         return "Embree: the CPU's widest ISA (its own choice; not capped in this process)"
+    if not config:
+        return (f"Embree: {EMBREE_SHIM.name} preloaded, no Embree device yet (Mitsuba "
+                f"creates it with the first scene)")
     caps = [kv.split("=", 1)[1] for kv in config.split(",") if kv.startswith("max_isa=")]
     if not caps:
         return f"Embree: not capped (device configuration \"{config}\")"
