@@ -85,8 +85,8 @@ def parse_args(argv=None):
                         f"{bench.ISO_DEFAULT!r} is always measured): "
                         + "; ".join(bench.PEERS))
     p.add_argument("--isa", choices=("native", "avx2"), default=None,
-                   help="compile Dr.Jit's kernels for this ISA (ISOMITSUBA_LLVM_ISA, "
-                        "inherited by the children; Embree keeps its own; default: as set)")
+                   help="compile Dr.Jit's kernels for this ISA and cap Embree at it "
+                        "(isomitsuba.isa.reexec; the children inherit both; default: as set)")
     p.add_argument("--time-peer", default=None, help=argparse.SUPPRESS)  # child mode
     p.add_argument("--shadow-runs", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)

@@ -16,9 +16,9 @@ per peer, the ratios sdfgrid / isosurface and isosurface / mesh, their median an
 view against the targets (>= 3.5x, <= 1.0), the isosurface's loop steps per ray and
 predicted lane utilisation per view, and the render kernel's execution time.
 
-``--isa avx2`` re-targets Dr.Jit's kernels in the child to AVX2 with 8 lanes
-(:mod:`isomitsuba.isa`); Embree (the mesh, sdfgrid's BVH) keeps its own choice, AVX-512
-on an AVX-512 CPU. The header says both.
+``--isa avx2`` re-targets Dr.Jit's kernels in the child to AVX2 with 8 lanes and caps
+Embree (the mesh, sdfgrid's BVH) at AVX2 too (:func:`isomitsuba.isa.child_env`); the
+header says what each child reported.
 """
 
 from __future__ import annotations

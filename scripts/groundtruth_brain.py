@@ -47,8 +47,8 @@ def parse_args(argv=None):
     p.add_argument("--iso", type=float, default=35.0)
     p.add_argument("--geo-res", type=int, default=512, help="pixel grid of the geometry maps")
     p.add_argument("--isa", choices=("native", "avx2"), default=None,
-                   help="compile Dr.Jit's kernels for this ISA (ISOMITSUBA_LLVM_ISA, "
-                        "inherited by the children; Embree keeps its own)")
+                   help="compile Dr.Jit's kernels for this ISA and cap Embree at it "
+                        "(isomitsuba.isa.reexec; the children inherit both)")
     p.add_argument("--time-child", choices=("iso", "sdf"), default=None)
     return p.parse_args(argv)
 
