@@ -140,8 +140,14 @@ def _sizes(sensor, spp) -> tuple:
 
 def _state(integrator, scene, sensor, seed, spp) -> list:
     settings = {k: v for k, v in vars(integrator).items() if not k.startswith("_frozen")}
-    return [_sizes(sensor, spp), len(scene.shapes()), len(scene.emitters()),
-            leaves(settings), state(scene)]
+    items = [_sizes(sensor, spp), len(scene.shapes()), len(scene.emitters()),
+             *leaves(settings), *state(scene)]
+    # The Dr.Jit variables as they are; every Python value folded into one string:
+    # Dr.Jit traverses a list item by item, at a few microseconds per Python value
+    # (~200 of them), but compares one string at once
+    variables = [x for x in items if dr.is_jit_v(type(x))]
+    key = repr([x for x in items if not dr.is_jit_v(type(x))])
+    return [variables, key]
 
 
 def _record(integrator, scene, sensor, seed, spp):
