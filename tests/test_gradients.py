@@ -41,6 +41,22 @@ def scene(mi, integrator, normals):
     return _scenes[key]
 
 
+def ball_scene(mi, integrator, shape, **extra):
+    """The 24^2 view of the N^3 ball used by test05-07: ``shape`` the isosurface's keys
+    (without ``to_world``), ``extra`` more scene entries (a light)."""
+    return mi.load_dict({
+        "type": "scene", "integrator": integrator,
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(
+                       origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "stratified", "sample_count": 1, "jitter": False}},
+        "a": {"type": "isosurface", **shape,
+              "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))},
+        **extra})
+
+
 @pytest.mark.parametrize("integrator, normals", CASES, ids=lambda v: v)
 @pytest.mark.parametrize("what", list(PERTURBATIONS))
 def test01_forward_matches_central_differences(mi, dr, integrator, normals, what):
@@ -137,17 +153,7 @@ def test05_stored_sample_type_does_not_matter(mi, dr, tmp_path):
     grads = []
     for data in ({"filename": str(tmp_path / "ball8.npy")},
                  {"data": mi.TensorXf(values.astype(np.float32))}):
-        s = mi.load_dict({
-            "type": "scene", "integrator": {"type": "isoaov", "aovs": "dd:depth"},
-            "sensor": {"type": "perspective", "fov": 40,
-                       "to_world": mi.ScalarTransform4f().look_at(
-                           origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
-                       "film": {"type": "hdrfilm", "width": 24, "height": 24,
-                                "rfilter": {"type": "box"}},
-                       "sampler": {"type": "stratified", "sample_count": 1,
-                                   "jitter": False}},
-            "a": {"type": "isosurface", "iso": 120.0, **data,
-                  "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))}})
+        s = ball_scene(mi, {"type": "isoaov", "aovs": "dd:depth"}, {"iso": 120.0, **data})
         stored = bridge.isosurfaces(s)[0]._grid.dtype
         assert stored == ("uint16" if "filename" in data else "float32")
         params = mi.traverse(s)
@@ -174,18 +180,8 @@ def test06_sample_gradients_of_a_stored_type(mi, dr, tmp_path, normals):
     grads = []
     for data in ({"filename": str(tmp_path / "ball8.npy")},
                  {"data": mi.TensorXf(values.astype(np.float32))}):
-        s = mi.load_dict({
-            "type": "scene", "integrator": {"type": "isodirect"},
-            "sensor": {"type": "perspective", "fov": 40,
-                       "to_world": mi.ScalarTransform4f().look_at(
-                           origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
-                       "film": {"type": "hdrfilm", "width": 24, "height": 24,
-                                "rfilter": {"type": "box"}},
-                       "sampler": {"type": "stratified", "sample_count": 1,
-                                   "jitter": False}},
-            "light": {"type": "point", "position": [1.5, -3, 2.5], "intensity": 25},
-            "a": {"type": "isosurface", "iso": 120.0, "normals": normals, **data,
-                  "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))}})
+        s = ball_scene(mi, {"type": "isodirect"}, {"iso": 120.0, "normals": normals, **data},
+                       light={"type": "point", "position": [1.5, -3, 2.5], "intensity": 25})
         iso = bridge.isosurfaces(s)[0]
         params = mi.traverse(s)
         t = params["a.data"]
@@ -211,18 +207,9 @@ def test07_iso_gradient_of_scaled_samples(mi, dr):
     from isomitsuba.study.fields import ball
     grads = []
     for scale in (1.0, 2.0 ** 40):
-        s = mi.load_dict({
-            "type": "scene", "integrator": {"type": "isoaov", "aovs": "dd:depth"},
-            "sensor": {"type": "perspective", "fov": 40,
-                       "to_world": mi.ScalarTransform4f().look_at(
-                           origin=[0, -4, 0.5], target=[0, 0, 0], up=[0, 0, 1]),
-                       "film": {"type": "hdrfilm", "width": 24, "height": 24,
-                                "rfilter": {"type": "box"}},
-                       "sampler": {"type": "stratified", "sample_count": 1,
-                                   "jitter": False}},
-            "a": {"type": "isosurface", "iso": 0.2 * scale,
-                  "data": mi.TensorXf((ball(N) * scale).astype(np.float32)),
-                  "to_world": mi.ScalarTransform4f().translate(-1).scale(2 / (N - 1))}})
+        s = ball_scene(mi, {"type": "isoaov", "aovs": "dd:depth"},
+                       {"iso": 0.2 * scale,
+                        "data": mi.TensorXf((ball(N) * scale).astype(np.float32))})
         assert (bridge.isosurfaces(s)[0]._value_scale == 1.0) == (scale == 1.0)
         params = mi.traverse(s)
         grads.append(G.forward_gradient(mi, dr, s, params, G.iso_shift()) * scale)
