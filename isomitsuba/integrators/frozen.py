@@ -2,18 +2,14 @@
 
 Every ``mi.render`` re-runs the integrator's Python code to trace the frame's kernel,
 although the kernel itself comes from Dr.Jit's cache: for the default brain scene at
-512^2 that tracing costs ~2.6 ms of a ~12 ms frame for the iso-surface (its
-intersection is Python) and ~1.2 ms for a native mesh (``docs/perf.md``). A frozen
-function records the kernels of a call and replays them on later calls with new input
-values, without tracing. :func:`render` does that for ``isodirect``, ``isopath`` and
-``isoaov`` (their ``render``) on scenes whose shapes are all iso-surfaces (with any
-emitters): the same images, bit for bit (``tests/test_frozen.py``). Other scenes are
-traced as before: a replay after a native shape's data changed can crash the process
-(seen with ``sdfgrid``: its grid replaced through ``params.update()``), and which
-native shapes are safe is Mitsuba's to say, not this project's; a distributed
-iso-surface (:class:`~isomitsuba.distributed.composite.BrickedSurface`) asks its
-workers in the middle of the trace, which a recording cannot hold (Dr.Jit aborts).
-Only iso-surface classes that declare ``FREEZABLE`` qualify.
+512^2 that tracing costs ~2.3 ms of host time a frame for the iso-surface (its
+intersection is Python; ~1 ms for a native mesh). A frozen function records the
+kernels of a call and replays them on later calls with new input values, without
+tracing (~0.6-0.9 ms of host time a frame here; 512^2 frames 10.75 -> 9.10 ms,
+``scripts/frozen_frames.py``, ``docs/perf.md``). :func:`render` does that for
+``isodirect``, ``isopath`` and ``isoaov`` (their ``render``) on scenes whose shapes
+are all iso-surfaces (with any emitters): the same images, bit for bit
+(``tests/test_frozen.py``).
 
 What a replay sees, and what makes Dr.Jit record again:
 
@@ -22,23 +18,35 @@ What a replay sees, and what makes Dr.Jit record again:
 - an iso-surface's variables live in the Python object behind its stand-in, which
   that traversal does not reach (:mod:`isomitsuba.parameters`): :func:`state` lists
   them, and its Python settings (numbers, strings, scalar transforms such as
-  ``to_world``, array shapes) as plain values, a change of which records again;
+  ``to_world``, array shapes) as plain values, a change of which records again
+  (``IsoSurface.FROZEN_SKIP`` names what no primal kernel reads);
 - sizes Mitsuba's C++ render reads as integers (film and crop size and offset, the
   sampler's sample count, ``spp``) and the integrator's own settings: a change records
   again (up to :data:`LIMIT` recordings are kept per integrator, least recently used
-  dropped). The first changes of an iso-value, a seed or a camera record once more
-  (Dr.Jit makes the values opaque then: ``auto_opaque``), later ones replay.
+  dropped). The first changes of an iso-value, a seed or a camera record once or twice
+  more (Dr.Jit makes the values opaque then: ``auto_opaque``), later ones replay.
 
-A frame is rendered the usual way (traced) where freezing cannot apply: scenes with
-native shapes (above), scalar variants and CUDA ones (untested here), ``develop=False``, AD enabled (Mitsuba's
-``render_forward`` / ``render_backward`` and direct renders with gradients;
-``mi.render`` runs its primal pass with AD suspended, so that one is frozen), inside
-another frozen function, with the integrator's ``freeze`` set false or the environment
-variable ``ISOMITSUBA_FREEZE=0`` (A/B timings), and where Dr.Jit refuses to record the
-scene. The last happens when a virtual call's class (e.g. ``BSDF``) has live instances
-that the scene does not hold (another scene's, a stray ``mi.load_dict`` of a BSDF):
-Dr.Jit cannot then collect every callee's variables from the inputs. That scene is
-then rendered traced from then on, with a log message (Info) saying why.
+A frame is rendered the usual way (traced) where freezing cannot or must not apply:
+
+- scenes with native shapes: a replay after a native shape's data changed can crash
+  the process (seen with ``sdfgrid``: its grid replaced through ``params.update()``),
+  and which native shapes are safe is Mitsuba's to say, not this project's;
+- iso-surface classes that do not declare ``FREEZABLE``: the distributed
+  :class:`~isomitsuba.distributed.composite.BrickedSurface` asks its workers in the
+  middle of the trace, which a recording cannot hold (Dr.Jit aborts);
+- AD enabled (Mitsuba's ``render_forward`` / ``render_backward``, direct renders with
+  gradients; ``mi.render`` runs its primal pass with AD suspended, so that one is
+  frozen), ``develop=False``, scalar and CUDA variants (the latter untested here),
+  inside another frozen function, the integrator's ``freeze`` false, or the
+  environment variable ``ISOMITSUBA_FREEZE=0`` (A/B timings);
+- a scene Dr.Jit refuses to record: when a virtual call's class (e.g. ``BSDF``) has
+  live instances that the scene does not hold (another scene's, a stray
+  ``mi.load_dict`` of a BSDF), Dr.Jit cannot collect every callee's variables from the
+  inputs. That scene is rendered traced from then on, with a log message (Info).
+
+Python's garbage collection is off during a frozen call: a collection inside a
+recording can free an old scene's memory-mapped volume, whose release is a host
+function Dr.Jit cannot record (``std::terminate``).
 """
 
 from __future__ import annotations
