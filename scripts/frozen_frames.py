@@ -7,17 +7,16 @@ The core benchmark's scene (BrainSmall, iso 35, README view, 1 spp, ``isodirect`
 Phong, shadows off) with the default ``isosurface`` and with the mesh (``mesh MC, face
 normals``), each in a child process of its own per round and mode:
 
-- ``traced``: every frame re-traced (``ISOMITSUBA_FREEZE=0`` for the iso-surface; the
-  mesh's scene has a native shape, which ``isodirect`` never freezes);
-- ``frozen``: the iso-surface as ``isodirect`` renders it by default (its frames
+- ``traced``: every frame re-traced, as both render by default;
+- ``frozen``: the iso-surface with ``isodirect``'s opt-in ``freeze`` true (its frames
   replayed, :mod:`isomitsuba.integrators.frozen`), the mesh through
-  ``dr.freeze(mi.render)`` written by hand, as a Mitsuba user may do for a mesh.
+  ``dr.freeze(mi.render)`` written by hand (``isodirect`` never freezes a scene with a
+  native shape), as a Mitsuba user may do.
 
 Each child renders ``--runs`` frames after 5 warm-up ones (the first frames record),
 changing the seed every frame, and reports the median wall-clock frame, the median
 kernel execution time (``dr.kernel_history``) and how often Dr.Jit recorded. The
-benchmarks (``bench_core.py``, ``bench_views.py``) time the defaults: the iso-surface
-frozen, the mesh traced; this script says what the mesh would gain from freezing too.
+benchmarks (``bench_core.py``, ``bench_views.py``) time the defaults, both traced.
 """
 
 from __future__ import annotations
@@ -65,6 +64,8 @@ def child(args) -> int:
     name = bench.ISO_DEFAULT if peer == "isosurface" else bench.PRIMARY_MESH
     bench.build_peers(b, [name], [])
     scene = b.scenes[name]
+    if peer == "isosurface":
+        scene.integrator().freeze = mode == "frozen"
     render = dr.freeze(lambda s, seed: mi.render(s, seed=seed)) \
         if peer == "mesh" and mode == "frozen" else \
         (lambda s, seed: mi.render(s, seed=seed))
@@ -104,8 +105,7 @@ def main(argv=None) -> int:
         for peer in ("isosurface", "mesh"):
             for mode in (("traced", "frozen") if rnd % 2 == 0 else ("frozen", "traced")):
                 env = isa.child_env(args.isa)
-                if peer == "isosurface" and mode == "traced":
-                    env["ISOMITSUBA_FREEZE"] = "0"
+                env.pop("ISOMITSUBA_FREEZE", None)
                 cmd = [sys.executable, str(Path(__file__).resolve()), "--child", peer, mode,
                        "--runs", str(args.runs), "--res", str(args.res)]
                 p = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -131,9 +131,9 @@ def main(argv=None) -> int:
         kernel = np.median([g["kernel_ms"] for g in got])
         print(f"| {peer} | {mode} | {med[peer, mode]:.2f} ({per_round}) | {kernel:.2f} | "
               f"{counts}{note} |")
-    print(f"\niso / mesh: both traced {med['isosurface', 'traced'] / med['mesh', 'traced']:.2f}; "
-          f"defaults (iso frozen, mesh traced) "
-          f"{med['isosurface', 'frozen'] / med['mesh', 'traced']:.2f}; both frozen "
+    print(f"\niso / mesh: both traced (the defaults) "
+          f"{med['isosurface', 'traced'] / med['mesh', 'traced']:.2f}; iso frozen, mesh "
+          f"traced {med['isosurface', 'frozen'] / med['mesh', 'traced']:.2f}; both frozen "
           f"{med['isosurface', 'frozen'] / med['mesh', 'frozen']:.2f}")
     return 0
 

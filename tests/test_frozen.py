@@ -1,11 +1,11 @@
 """Frozen frames (``isomitsuba.integrators.frozen``): replays render what tracing renders.
 
-Each scene is rendered by its integrator frozen (the default) and traced (``freeze``
-false) and the images compared bit for bit, after every kind of change a user makes:
+Each scene is rendered by its integrator frozen (``freeze`` true, an opt-in) and
+traced (``freeze`` false) and the images compared bit for bit, after every kind of change a user makes:
 seeds, samples, the iso-value, the data, ``to_world``, a BSDF, a light, the camera,
 the film size, an integrator setting. Recording counts show that iso-value and seed
-changes replay once warmed up. Frames with AD enabled, scenes Dr.Jit refuses to record
-and ``ISOMITSUBA_FREEZE=0`` are rendered traced.
+changes replay once warmed up. Frames with AD enabled, scenes with native shapes,
+scenes Dr.Jit refuses to record, the default and ``ISOMITSUBA_FREEZE=0`` are traced.
 """
 
 import numpy as np
@@ -56,10 +56,10 @@ def check(mi, scene, **kw):
 
 
 INTEGRATORS = {
-    "isodirect": {"type": "isodirect", "shadows": True},
-    "isopath": {"type": "isopath", "max_depth": 3},
+    "isodirect": {"type": "isodirect", "shadows": True, "freeze": True},
+    "isopath": {"type": "isopath", "max_depth": 3, "freeze": True},
     "isoaov": {"type": "isoaov", "aovs": "dd:depth,nn:normal,cc:cell",
-               "rgb": {"type": "isodirect"}},
+               "rgb": {"type": "isodirect"}, "freeze": True},
 }
 
 
@@ -105,7 +105,8 @@ def test01_replays_match_traced_frames(mi, dr, name):
 
 
 def test02_every_kind_of_change(mi, dr):
-    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "shadows": True}))
+    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "shadows": True,
+                                         "freeze": True}))
     params = mi.traverse(scene)
     last = check(mi, scene)
 
@@ -168,7 +169,7 @@ def test04_refused_scene_renders_traced(mi, dr):
     """Another scene's BSDF alive: Dr.Jit cannot collect every callee of the frame's
     BSDF call from this scene, refuses to record, and the frame is traced instead."""
     other = mi.load_dict({"type": "diffuse"})       # noqa: F841 (kept alive)
-    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect"}))
+    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "freeze": True}))
     refused = scene.integrator().__dict__.setdefault("_frozen_refused", {})
     img = np.array(mi.render(scene))
     assert list(refused) == [id(scene)] and "virtual function call" in refused[id(scene)]
@@ -182,7 +183,7 @@ def test05_native_shapes_traced(mi, dr):
     grid = ball(8, 0.6)
     sdf = {"sdf": {"type": "sdfgrid", "grid": mi.TensorXf(-grid[..., None]),
                    "to_world": mi.ScalarTransform4f().translate([0.5, 0, 0])}}
-    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect"}, extra=sdf))
+    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "freeze": True}, extra=sdf))
     params = mi.traverse(scene)
     first = np.array(mi.render(scene))
     params["sdf.grid"] = mi.TensorXf(-(grid[..., None] - 0.2))
@@ -193,12 +194,15 @@ def test05_native_shapes_traced(mi, dr):
     assert np.array_equal(second, traced(mi, scene))
 
 
-def test06_opt_outs(mi, dr, monkeypatch):
-    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "freeze": False}))
+def test06_opt_in(mi, dr, monkeypatch):
+    """Frames are traced unless the integrator's ``freeze`` is true;
+    ``ISOMITSUBA_FREEZE=0`` overrides it."""
+    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect"}))
+    assert scene.integrator().freeze is False
     mi.render(scene)
     assert recordings(scene) is None
     monkeypatch.setenv("ISOMITSUBA_FREEZE", "0")
-    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect"}))
+    scene = mi.load_dict(scene_dict(mi, {"type": "isodirect", "freeze": True}))
     img = np.array(mi.render(scene))
     assert recordings(scene) is None
     monkeypatch.delenv("ISOMITSUBA_FREEZE")

@@ -20,9 +20,10 @@
      - A nested integrator for the RGB channels. (Default: none, RGB is 0)
    * - freeze
      - boolean
-     - Replay each frame's recorded kernels instead of tracing them again
+     - Opt-in: replay each frame's recorded kernels instead of tracing them again
        (``dr.freeze``, :mod:`.frozen`), in scenes of iso-surfaces only: the same
-       images, less Python per frame. (Default: true)
+       images, less Python per frame; read the image ``mi.render`` returns, not the
+       film's ``bitmap()`` (:mod:`.frozen`). (Default: false)
 
 Like Mitsuba's ``aov`` integrator, the film gets one channel per scalar (``dd.T``,
 ``nn.X``, ``nn.Y``, ``nn.Z``, ...) after R, G, B, A, so an ``hdrfilm`` writes them into
@@ -64,7 +65,7 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
             value = props[key]
             if isinstance(value, mi.SamplingIntegrator):
                 self.nested = value
-        self.freeze = props.get("freeze", True)
+        self.freeze = props.get("freeze", False)
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         return frozen.render(self, scene, sensor, seed, spp, develop, evaluate)

@@ -28,9 +28,10 @@
      - Hide directly visible emitters (environment, area lights). (Default: false)
    * - freeze
      - boolean
-     - Replay each frame's recorded kernels instead of tracing them again
+     - Opt-in: replay each frame's recorded kernels instead of tracing them again
        (``dr.freeze``, :mod:`.frozen`), in scenes of iso-surfaces only: the same
-       images, less Python per frame. (Default: true)
+       images, less Python per frame; read the image ``mi.render`` returns, not the
+       film's ``bitmap()`` (:mod:`.frozen`). (Default: false)
 
 Phong shading is two-sided (the normal is flipped towards the viewer); its diffuse
 colour is the BSDF's ``eval_diffuse_reflectance``. Light arrives from each emitter's
@@ -69,7 +70,7 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         self.exponent = props.get("exponent", 32.0)
         self.shadows = props.get("shadows", True)
         self.hide_emitters = props.get("hide_emitters", False)
-        self.freeze = props.get("freeze", True)
+        self.freeze = props.get("freeze", False)
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         return frozen.render(self, scene, sensor, seed, spp, develop, evaluate)

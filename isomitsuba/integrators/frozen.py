@@ -7,9 +7,16 @@ intersection is Python; ~1 ms for a native mesh). A frozen function records the
 kernels of a call and replays them on later calls with new input values, without
 tracing (~0.6-0.9 ms of host time a frame here; 512^2 frames 10.75 -> 9.10 ms,
 ``scripts/frozen_frames.py``, ``docs/perf.md``). :func:`render` does that for
-``isodirect``, ``isopath`` and ``isoaov`` (their ``render``) on scenes whose shapes
-are all iso-surfaces (with any emitters): the same images, bit for bit
-(``tests/test_frozen.py``).
+``isodirect``, ``isopath`` and ``isoaov`` (their ``render``) with ``freeze`` set true,
+on scenes whose shapes are all iso-surfaces (with any emitters): the same images, bit
+for bit (``tests/test_frozen.py``).
+
+**Opt-in, because of the film.** After frozen frames the film's own storage is not
+safe to read: the viewer, which read ``film.bitmap()`` after each frame (several film
+sizes, hence several recordings), segfaulted there now and then (3 of 7 runs of its
+browser tests with an empty kernel cache). The image ``mi.render`` returns is the
+frame's; read that. The CLI and the viewer read the film (its channel names), so they
+render traced, as does every scene by default.
 
 What a replay sees, and what makes Dr.Jit record again:
 
@@ -37,8 +44,8 @@ A frame is rendered the usual way (traced) where freezing cannot or must not app
 - AD enabled (Mitsuba's ``render_forward`` / ``render_backward``, direct renders with
   gradients; ``mi.render`` runs its primal pass with AD suspended, so that one is
   frozen), ``develop=False``, scalar and CUDA variants (the latter untested here),
-  inside another frozen function, the integrator's ``freeze`` false, or the
-  environment variable ``ISOMITSUBA_FREEZE=0`` (A/B timings);
+  inside another frozen function, the integrator's ``freeze`` false (the default),
+  or the environment variable ``ISOMITSUBA_FREEZE=0`` (overrides ``freeze``);
 - a scene Dr.Jit refuses to record: when a virtual call's class (e.g. ``BSDF``) has
   live instances that the scene does not hold (another scene's, a stray
   ``mi.load_dict`` of a BSDF), Dr.Jit cannot collect every callee's variables from the
@@ -125,7 +132,7 @@ def state(scene, *args, **kwargs) -> list:
 def enabled(integrator) -> bool:
     """Whether ``integrator`` freezes its frames at all (its ``freeze`` property and
     :data:`ENV`); per frame, :func:`render` checks the rest."""
-    return bool(getattr(integrator, "freeze", True)) and \
+    return bool(getattr(integrator, "freeze", False)) and \
         os.environ.get(ENV, "1").strip() not in ("0", "false", "no", "off")
 
 

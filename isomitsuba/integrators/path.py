@@ -18,9 +18,10 @@
      - Hide directly visible emitters. (Default: false)
    * - freeze
      - boolean
-     - Replay each frame's recorded kernels instead of tracing them again
+     - Opt-in: replay each frame's recorded kernels instead of tracing them again
        (``dr.freeze``, :mod:`.frozen`), in scenes of iso-surfaces only: the same
-       images, less Python per frame. (Default: true)
+       images, less Python per frame; read the image ``mi.render`` returns, not the
+       film's ``bitmap()`` (:mod:`.frozen`). (Default: false)
 
 The same estimator as Mitsuba's ``path`` integrator: emitter sampling and BSDF
 sampling combined by multiple importance sampling (power heuristic), Russian roulette
@@ -63,7 +64,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
         self.max_depth = props.get("max_depth", -1)
         self.rr_depth = props.get("rr_depth", 5)
         self.hide_emitters = props.get("hide_emitters", False)
-        self.freeze = props.get("freeze", True)
+        self.freeze = props.get("freeze", False)
 
         if self.max_depth < -1 or self.max_depth == 0:
             raise ValueError(f"isopath: max_depth must be -1 (unbounded) or >= 1, got "
