@@ -93,6 +93,16 @@ MUTANTS = [
     m("marmitt-middle-piece", CELL + "marmitt.py",
       "return hit_a | hit_b | hit_c, lo, hi", "return hit_a | hit_c, lo, hi",
       "tests/test_cell.py", "the piece between the derivative roots is never tested"),
+    m("marmitt-hull-end", CELL + "marmitt.py",
+      "((f0 > 0) & (b1 > 0) & (b2 > 0) & (f1 > 0))", "((f0 > 0) & (b1 > 0) & (f1 > 0))",
+      "tests/test_cell.py tests/test_stability.py",
+      "the one-sign shortcut ignores the Bernstein coefficient next to the end: a close "
+      "root pair there is skipped"),
+    m("marmitt-monotone-middle", CELL + "marmitt.py",
+      "((d0 > 0) & (d1 > 0) & (d2 > 0))", "((d0 > 0) & (d2 > 0))",
+      "tests/test_cell.py tests/test_stability.py",
+      "the monotone shortcut tests the derivative at the ends only: a derivative with two "
+      "roots inside passes"),
     m("marmitt-newton-loose", CELL + "marmitt.py",
       "CONVERGED = 2.0 ** -23", "CONVERGED = 2.0 ** -8",
       "tests/test_error_bounds.py -k test01", "Newton stops at 4e-3 cells"),

@@ -247,3 +247,47 @@ def test13_method_parameters(mods):
     with pytest.raises(ParameterError, match=r'method "linear": unknown parameter\(s\) '
                                              r'eps; valid: none'):
         cell.make_method("linear", eps=1e-3)
+
+
+def test14_bracket_shortcut_agrees_with_the_split(mods):
+    """Marmitt's bracket skips the split at the derivative's roots where Bernstein
+    bounds show the cubic monotone or of one sign on the interval: on random cubics,
+    cubics with close root pairs and tangent touches (the cases the shortcut's
+    one-sign test could get wrong) and cubics on tiny and huge value scales, it finds
+    a hit exactly where the split does, with the split's bracket, except where the
+    split puts a derivative root within rounding of the interval's end (the shortcut
+    then keeps the whole interval: a bracket a few ulps longer that holds the same
+    root; 2 of ~7800 hits here)."""
+    mi, dr, cell = mods
+    from isomitsuba.cell import marmitt
+    from isomitsuba.cell.cubic import eval_cubic
+    rng = np.random.default_rng(14)
+    n = 4000
+    # (a) random coefficients; (b) a double root at r in the interval, nudged by eps
+    # either way (two close roots, or none), anywhere from the middle of the interval
+    # to just inside its end (where the Bernstein bound next to the end is what sees it)
+    k_rand = rng.normal(size=(n, 4)) * 10.0 ** rng.uniform(-3, 3, (n, 1))
+    r = rng.uniform(0.05, 1.0, n)
+    a = rng.uniform(0.5, 2.0, n) * rng.choice([-1, 1], n)
+    eps = rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-9, -2, n)
+    # (s - r)^2 (a s + 1) + eps, expanded
+    k_pair = np.stack([a, 1 - 2 * a * r, a * r * r - 2 * r, r * r + eps], axis=1)
+    ks = np.concatenate([k_rand, k_pair, k_pair * 1e30, k_pair * 1e-30])
+    s1 = np.concatenate([rng.uniform(0.01, 1.8, n),
+                         r + rng.uniform(0, 1, n) ** 3 * rng.uniform(0, 1.2, n)] * 2)
+    k = tuple(mi.Float(ks[:, i]) for i in range(4))
+    s0, s1 = mi.Float(0), mi.Float(s1)
+    f0, f1 = eval_cubic(k, s0), eval_cubic(k, s1)
+    got = [np.array(v) for v in marmitt.bracket(k, s0, s1, f0, f1)]
+    want = [np.array(v) for v in marmitt._split_bracket(k, s0, s1, f0, f1)]
+    assert np.array_equal(got[0], want[0])
+    hit = want[0]
+    assert hit.sum() > n // 2 and (~hit).sum() > n // 2       # both outcomes covered
+    same = (got[1] == want[1]) & (got[2] == want[2])
+    assert (hit & ~same).sum() <= hit.sum() // 1000
+    # Where they differ, the shortcut's bracket holds the split's, and is longer by a
+    # few ulps of the interval's end at most
+    end = np.array(s1)
+    odd = hit & ~same
+    assert np.all(got[1][odd] <= want[1][odd]) and np.all(got[2][odd] >= want[2][odd])
+    assert np.all((want[1] - got[1] + got[2] - want[2])[odd] <= 4 * 2.0 ** -23 * end[odd])

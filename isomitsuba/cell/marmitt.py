@@ -50,11 +50,42 @@ def bracket(k, s0, s1, f0=None, f1=None):
 
     Returns ``(hit, lo, hi)``: where ``hit``, the first root lies in ``[lo, hi]`` and
     the cubic is monotone there. ``f0``/``f1`` may pass already known end values.
+
+    Most cells the loop tests need no split: a cubic whose derivative has Bernstein
+    coefficients of one strict sign on ``[s0, s1]`` is monotone there (its only
+    bracket is the whole interval), and one whose own Bernstein coefficients are of
+    one strict sign has no root there (the convex hull property). Only the other
+    lanes solve for the derivative's roots, in a symbolic ``if`` that SIMD packets
+    without such a lane branch around. Both tests are sufficient conditions, and
+    where they hold the split (in exact arithmetic) finds no derivative root inside
+    and brackets ``[s0, s1]`` by its end values, which is what the shortcut returns.
     """
     if f0 is None:
         f0 = eval_cubic(k, s0)
     if f1 is None:
         f1 = eval_cubic(k, s1)
+    a, b, _, _ = k
+    # Bernstein coefficients on [s0, s1] of the derivative (a quadratic) and of the
+    # cubic, from the end values and slopes
+    h = s1 - s0
+    d0, d2 = eval_cubic_deriv(k, s0), eval_cubic_deriv(k, s1)
+    d1 = dr.fma(dr.fma(3 * a, s0, b), h, d0)
+    b1, b2 = dr.fma(d0, h * (1.0 / 3.0), f0), dr.fma(-d2, h * (1.0 / 3.0), f1)
+    simple = (((d0 > 0) & (d1 > 0) & (d2 > 0)) | ((d0 < 0) & (d1 < 0) & (d2 < 0)) |
+              ((f0 > 0) & (b1 > 0) & (b2 > 0) & (f1 > 0)) |
+              ((f0 < 0) & (b1 < 0) & (b2 < 0) & (f1 < 0)))
+    # `== False`, not `~`: scalar variants' masks are Python bools
+    return dr.if_stmt((k, s0, s1, f0, f1), simple == False,  # noqa: E712
+                      _split_bracket, _whole_bracket, label="marmitt_split")
+
+
+def _whole_bracket(k, s0, s1, f0, f1):
+    """:func:`bracket` of a cubic that is monotone or of one sign on ``[s0, s1]``."""
+    return brackets(f0, f1), s0, s1
+
+
+def _split_bracket(k, s0, s1, f0, f1):
+    """:func:`bracket` by the split at the derivative's roots."""
     e1, e2 = _derivative_roots(k, s0, s1)
     fe1, fe2 = eval_cubic(k, e1), eval_cubic(k, e2)
     hit_a, hit_b, hit_c = brackets(f0, fe1), brackets(fe1, fe2), brackets(fe2, f1)
