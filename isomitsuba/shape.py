@@ -432,15 +432,16 @@ class IsoSurface:
         box = (dr.maximum(c - radius, 0), dr.minimum(c + (radius + 1), top))
         return self._trace(ray, active, box)[0]
 
-    def _trace(self, ray, active, box=None):
+    def _trace(self, ray, active, box=None, test_only=False):
         """(preliminary intersection, traversal steps, budget exhausted) of ``ray``;
         ``box`` (grid-space corners, per lane) limits the search further to a part of
-        the grid. Not differentiated (AD suspended; hits are attached afterwards by
+        the grid; ``test_only``: only whether there is a hit (a mask), not where. Not
+        differentiated (AD suspended; hits are attached afterwards by
         isomitsuba.attach)."""
         with dr.suspend_grad():
-            return self._trace_detached(ray, active, box)
+            return self._trace_detached(ray, active, box, test_only)
 
-    def _trace_detached(self, ray, active, box=None):
+    def _trace_detached(self, ray, active, box=None, test_only=False):
         o64, d64 = self._grid_ray(ray)
         active = mi.Bool(active)
 
@@ -480,6 +481,11 @@ class IsoSurface:
         o_e64 = mi.Vector3d(*(dr.fma(d64[a], t_near, o64[a]) for a in range(3)))
         o_e, d = mi.Vector3f(o_e64), mi.Vector3f(d64)
         s_end = mi.Float(t_far - t_near)
+        if test_only:
+            # A shadow ray: the traversal's bracket inside [0, maxt] is the answer
+            return self.grid_traversal.occluded(
+                self._grid, self.cell_method, o_e64, d64, o_e, d, s_end, self._iso,
+                active, self._budget)
         found, cell, s_hit, steps, exhausted = self.grid_traversal.find(
             self._grid, self.cell_method, o_e64, d64, o_e, d, s_end, self._iso, active,
             self._budget)
@@ -503,7 +509,9 @@ class IsoSurface:
         return pi, dr.select(active, steps, 0), active & exhausted
 
     def ray_test(self, ray, active=True):
-        return self.ray_intersect_preliminary(ray, active=active).is_valid() & active
+        """Whether ``ray`` hits the surface within ``[0, ray.maxt]``: the traversal's
+        bracket, without placing the hit in it (which shadow rays have no use for)."""
+        return self._trace(ray, active, test_only=True) & active
 
     # Misses of compute_surface_interaction are the escaped ray's interaction (JIT
     # variants): bridge.ray_intersect then needs no select against one

@@ -103,6 +103,11 @@ MUTANTS = [
       "tests/test_cell.py tests/test_stability.py",
       "the monotone shortcut tests the derivative at the ends only: a derivative with two "
       "roots inside passes"),
+    m("ray-test-past-maxt", "isomitsuba/shape.py",
+      "self._grid, self.cell_method, o_e64, d64, o_e, d, s_end, self._iso,\n                active, self._budget)",
+      "self._grid, self.cell_method, o_e64, d64, o_e, d, s_end + 1, self._iso,\n                active, self._budget)",
+      "tests/test_shape_api.py tests/test_scene.py -k ray_test",
+      "shadow rays count hits up to one cell beyond maxt"),
     m("marmitt-newton-loose", CELL + "marmitt.py",
       "CONVERGED = 2.0 ** -23", "CONVERGED = 2.0 ** -8",
       "tests/test_error_bounds.py -k test01", "Newton stops at 4e-3 cells"),

@@ -107,6 +107,28 @@ def test03_intersection_and_interaction(mi, dr, shape):
     assert np.array_equal(np.array(si.shape == pi.shape), np.ones_like(valid))
 
 
+@pytest.mark.parametrize("traversal", ["macrocell", "dda", "octree", "march"])
+def test03b_ray_test_is_the_hit_within_maxt(mi, traversal):
+    """ray_test (which skips the placement of the hit) says "hit" exactly where the
+    preliminary intersection finds one within [0, maxt], for every kind of traversal,
+    with maxt anywhere along the rays (before, across and beyond the surface); rays
+    whose hit lies within 1e-5 of maxt (rounding of the placed hit) are left out."""
+    from isomitsuba.shape import IsoSurface
+    shape = IsoSurface({"data": ball(N), "iso": 0.2, "traversal": traversal,
+                        "to_world": mi.ScalarTransform4f().translate(SHIFT.tolist())
+                        .translate(-1).scale(SCALE)})
+    _, _, ray = rays(mi, n=4000, seed=7)
+    t_full = np.array(shape.ray_intersect_preliminary(ray).t)
+    maxt = np.random.default_rng(8).uniform(2.0, 6.0, 4000).astype(np.float32)
+    ray.maxt = mi.Float(maxt)
+    want = np.array(shape.ray_intersect_preliminary(ray).is_valid())
+    got = np.array(shape.ray_test(ray))
+    clear = ~(np.abs(t_full - maxt) <= 1e-5 * maxt)
+    assert np.array_equal(got[clear], want[clear])
+    assert want[clear].sum() > 500 and (~want[clear]).sum() > 500
+    assert (np.isfinite(t_full) & ~want).sum() > 200       # hits beyond maxt occur
+
+
 def test04_error_bound(mi, dr, shape):
     """The bound that fills p_err after 3.9.1: it covers the hit's distance from the
     exact surface (float64 reference), and p_err is set where Mitsuba has the field."""

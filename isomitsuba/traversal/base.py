@@ -72,6 +72,11 @@ class Traversal:
         the budget ended (reported as no hit)."""
         raise NotImplementedError
 
+    def occluded(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
+        """Whether :meth:`find` finds a hit (same arguments), for shadow rays: where a
+        traversal knows that before it places the hit, it skips the placement."""
+        return self.find(grid, method, o64, d64, o, d, s_end, iso, active, budget)[0]
+
     def describe(self) -> str:
         """The traversal and its parameters, for ``repr``."""
         args = ", ".join(f"{k}={getattr(self, k)}" for k in self.parameters)

@@ -213,6 +213,12 @@ class CellTraversal(Traversal):
                 hit.exhausted)
 
 
+    def occluded(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
+        # The loop's bracket decides the hit; the placement inside it does not
+        return first_cell(grid, self.skip, o, d, s_end, iso, method.bracket, active,
+                          budget).found
+
+
 class DDA(CellTraversal):
     """Every cell along the ray, no empty-space skipping."""
 

@@ -99,6 +99,11 @@ class March(Traversal):
     def step_budget(self, shape_xyz) -> int:
         return step_budget(shape_xyz, self.step)
 
+    def occluded(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
+        # The bracketing segment decides the hit; the placement inside it does not
+        return first_segment(grid, o, d, s_end, iso, dr.opaque(mi.Float, self.step), active,
+                             budget)[0]
+
     def find(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
         # d is a unit vector: cells. Opaque, so that each step value does not compile
         # its own kernel (a literal would be baked into the IR)
