@@ -106,6 +106,46 @@ def test04_nonfinite_samples_of_a_mapped_file(tmp_path):
         Volume(np.full((2, 2, 2), np.nan, np.float32), nan="min")
 
 
+FORTRAN_RSS = r"""
+import json, sys
+import numpy as np
+from isomitsuba.volume import read_volume, volume
+volume.SCAN_BYTES = 2 << 20
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")                         # reset the peak (VmHWM) to the current RSS
+base = status("VmRSS")
+v = read_volume(sys.argv[1])
+print(json.dumps({"peak": status("VmHWM") - base, "c": bool(v.data.flags.c_contiguous),
+                  "ok": bool(np.array_equal(v.data, np.load(sys.argv[1])))}))
+"""
+
+
+def test04b_fortran_order_npy_is_transposed_once(tmp_path):
+    """A Fortran-order .npy (X slowest on disk) is mapped and transposed into one
+    C-contiguous array slab by slab, the file's pages released behind each: the load
+    adds the samples plus a few slabs to the process's peak RSS, not the file's pages
+    on top of the copy (2x, as np.ascontiguousarray of the map did)."""
+    import json
+    import subprocess
+    import sys
+    n = 192
+    data = (np.random.default_rng(5).random((n, n, n)) * 4000).astype(np.uint16)
+    path = tmp_path / "f.npy"
+    np.save(path, np.asfortranarray(data))
+    del data
+    out = subprocess.run([sys.executable, "-c", FORTRAN_RSS, str(path)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    samples = n ** 3 * 2
+    assert got["ok"] and got["c"]
+    # the samples once, 2 slabs of 2 MiB in flight and 2 MiB of slack
+    assert got["peak"] <= samples + (6 << 20), (got["peak"] / samples, got)
+
+
 @pytest.mark.usefixtures("variant")
 @pytest.mark.parametrize("dtype", ["uint8", "int16", "float16", "float32"])
 def test05_a_mapped_file_is_copied_once(mi, dr, tmp_path, dtype):

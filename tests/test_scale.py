@@ -206,7 +206,7 @@ for kind, path in zip(sys.argv[2::2], sys.argv[3::2]):
 # The formats and data= tensors each sample type is loaded from (the memory-mapped ones,
 # and the Dr.Jit tensor of the type where there is one: no 16-bit integer tensors)
 RSS_SOURCES = {"uint8": ["npy", "raw", "den", "nrrd", "nii", "TensorXu8"],
-               "uint16": ["npy", "raw", "nrrd", "nii"],
+               "uint16": ["npy", "npy-fortran", "raw", "nrrd", "nii"],
                "float32": ["npy", "raw", "vol", "nrrd", "nii", "TensorXf"]}
 
 
@@ -223,6 +223,9 @@ def write_as(path, fmt, v):
         v.tofile(path)
     elif fmt == "npy":
         np.save(path, v)
+    elif fmt == "npy-fortran":              # the same (Z, Y, X) array, X slowest on disk
+        path = path.with_suffix(".npy")
+        np.save(path, np.asfortranarray(v))
     elif fmt == "den":
         write_den(path, v)
     elif fmt == "vol":
@@ -239,7 +242,8 @@ def write_as(path, fmt, v):
 def test06_peak_rss_of_a_256_load(tmp_path, dtype):
     """A 256^3 volume through the shape (file or data= tensor -> samples in their own
     type -> device buffer, min-max bricks, distances), from every memory-mapped format
-    (.npy, raw, .den for uint8, .vol for float32, raw NRRD, NIfTI) and from a Dr.Jit
+    (.npy, also in Fortran order, raw, .den for uint8, .vol for float32, raw NRRD,
+    NIfTI) and from a Dr.Jit
     tensor of the type: the peak RSS each load adds (file-backed pages included) is at
     most 1.25 x the sample bytes + ACCELERATION_PEAK_BYTES_PER_SAMPLE per sample; a
     tensor's load adds at most 0.25 x the sample bytes + the acceleration structures

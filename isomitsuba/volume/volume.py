@@ -177,7 +177,8 @@ def _chunks(arr: np.ndarray):
 
 
 def release_pages(array: np.ndarray, start: int, stop: int) -> None:
-    """Drop the resident pages behind ``array.reshape(-1)[start:stop]`` from this
+    """Drop the resident pages behind elements ``[start, stop)`` of ``array`` in memory
+    order (``array.reshape(-1)[start:stop]`` of a C-contiguous one) from this
     process if ``array`` is a read-only memory map of a file (``np.memmap``): they stay
     in the kernel's page cache and are read again from it if touched, but no longer
     count in the process's memory. A no-op for any other array (anonymous memory is
@@ -198,18 +199,31 @@ def release_pages(array: np.ndarray, start: int, stop: int) -> None:
 
 def _converted(arr: np.ndarray, stored: np.dtype) -> np.ndarray:
     """``arr`` as a new C-contiguous array of type ``stored`` (float64 beyond float32's
-    range becomes +-inf). A C-contiguous memory map is converted chunk by chunk, its
-    pages released behind each (:func:`release_pages`): a big-endian or float64 file
-    is resident once, as the converted samples, not twice."""
+    range becomes +-inf). A memory map in C or Fortran order is converted chunk by
+    chunk, its pages released behind each (:func:`release_pages`): a big-endian,
+    float64 or Fortran-order file is resident once, as the converted samples, not
+    twice."""
     with np.errstate(over="ignore"):
-        if not (isinstance(arr, np.memmap) and arr.flags.c_contiguous):
-            return np.ascontiguousarray(arr, dtype=stored)
-        out = np.empty(arr.shape, stored)
-        flat, dst = arr.reshape(-1), out.reshape(-1)
-        for start, stop in _chunks(arr):
-            dst[start:stop] = flat[start:stop]
-            release_pages(flat, start, stop)
-    return out
+        mapped = isinstance(arr, np.memmap)
+        if mapped and arr.flags.c_contiguous:
+            out = np.empty(arr.shape, stored)
+            flat, dst = arr.reshape(-1), out.reshape(-1)
+            for start, stop in _chunks(arr):
+                dst[start:stop] = flat[start:stop]
+                release_pages(flat, start, stop)
+            return out
+        if mapped and arr.flags.f_contiguous and arr.ndim == 3:
+            # A Fortran-order file (X slowest): slabs of X planes, each a contiguous
+            # part of the file, transposed into place, their pages released behind
+            out = np.empty(arr.shape, stored)
+            plane = arr.shape[0] * arr.shape[1]
+            step = max(1, SCAN_BYTES // max(1, plane * arr.dtype.itemsize))
+            for x0 in range(0, arr.shape[2], step):
+                x1 = min(arr.shape[2], x0 + step)
+                out[:, :, x0:x1] = arr[:, :, x0:x1]
+                release_pages(arr, x0 * plane, x1 * plane)
+            return out
+        return np.ascontiguousarray(arr, dtype=stored)
 
 
 def scan_samples(arr: np.ndarray) -> tuple[int, int, float, float]:
