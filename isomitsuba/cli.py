@@ -324,10 +324,15 @@ def _render(args) -> int:
                     "cache" if k == 0 else "")
             print(f"{PROG}: {label}rendered {width}x{height} at {spp} spp{passes} in "
                   f"{t_render:.2f} s" + (f" ({note})" if note else ""))
-            print(f"{PROG}: wrote {exr} (linear float EXR) and {png} (sRGB 8-bit preview)")
+            print(wrote_image(exr, png))
     finally:                        # an error or ^C leaves no half-written line
         progress.clear()
     return 0
+
+
+def wrote_image(exr, png) -> str:
+    """The line that says where an image went (the EXR and its PNG preview)."""
+    return f"{PROG}: wrote {exr} (linear float EXR) and {png} (sRGB 8-bit preview)"
 
 
 # ------------------------------------------------------------------ info

@@ -113,6 +113,7 @@ def run_render_bricks(args, params: dict, out_exr: Path) -> int:
     """``render --bricks``: one sensor, composited on this client, written whole."""
     import time
 
+    from ..cli import wrote_image
     from .composite import render_bricks
     from .sweep import _write_whole, as_record
 
@@ -131,8 +132,7 @@ def run_render_bricks(args, params: dict, out_exr: Path) -> int:
     _write_whole(as_record(bitmap), out_exr)
     print(f"isomitsuba: rendered {args.scene} in {args.bricks} bricks in {seconds:.2f} s "
           f"(cluster start, brick reads and JIT compilation included)")
-    print(f"isomitsuba: wrote {out_exr} (linear float EXR) and "
-          f"{out_exr.with_suffix('.png')} (sRGB 8-bit preview)")
+    print(wrote_image(out_exr, out_exr.with_suffix(".png")))
     return 0
 
 
