@@ -62,11 +62,13 @@ def upload(array: np.ndarray):
     return dr.scalar.ArrayXf(flat)
 
 
-# Bytes per sample of the device buffer, per stored sample type. Integer samples are
-# packed into UInt32 words, 4 (8-bit) or 2 (16-bit) per word: Dr.Jit 1.5 has no 16-bit
-# integer arrays, and 32-bit gathers are native instructions where byte gathers are not
-# (uint8 frames took ~1.6x as long as uint16 ones with UInt8 gathers). Sample i sits in
-# bits [b (i % k), b (i % k + 1)) of word i // k, b = 8 or 16 (little-endian hosts)
+# Bytes per sample of the device buffer, per stored sample type. Samples narrower than
+# 32 bits are packed into UInt32 words, 4 (8-bit) or 2 (16-bit) per word: Dr.Jit 1.5 has
+# no 16-bit integer arrays, and 32-bit gathers are native instructions where byte and
+# half gathers are not (LLVM emits one scalar load per lane: uint8 frames took ~1.6x as
+# long as uint16 ones with UInt8 gathers, float16 ones 1.9x as long as float32 ones with
+# Float16 gathers). Sample i sits in bits [b (i % k), b (i % k + 1)) of word i // k,
+# b = 8 or 16 (little-endian hosts)
 SAMPLE_BYTES = {"uint8": 1, "int8": 1, "uint16": 2, "int16": 2, "float16": 2, "float32": 4}
 
 
@@ -101,7 +103,7 @@ def upload_samples(array: np.ndarray):
     flat = array.reshape(-1)            # a view: the Volume's samples are C-contiguous
     n = flat.size
     # ---- No copy: host memory already laid out as the buffer
-    packed = name not in ("float32", "float16")
+    packed = name != "float32"
     per_word = 4 // SAMPLE_BYTES[name] if packed else 1
     mapped = getattr(array, "_mmap", None) is not None
     layout = (flat.dtype == np.dtype(name).newbyteorder("<") and flat.flags.c_contiguous
@@ -109,13 +111,10 @@ def upload_samples(array: np.ndarray):
     if layout and not mapped:
         if name == "float32":
             return mi.Float(flat), name
-        if name == "float16":
-            return mi.Float16(flat), name
         return mi.UInt32(flat.view("<u4")), name
     # ---- One copy, chunk by chunk, into a buffer of Dr.Jit's own (on the LLVM backend
     # its numpy view is the buffer; elsewhere a host array that Dr.Jit then copies over)
-    kind, word = ((mi.UInt32, np.uint32) if packed else
-                  (mi.Float, np.float32) if name == "float32" else (mi.Float16, np.float16))
+    kind, word = (mi.UInt32, np.uint32) if packed else (mi.Float, np.float32)
     width = -(-n // per_word)
     llvm = dr.backend_v(mi.Float) == dr.JitBackend.LLVM
     buffer = dr.empty(kind, width) if llvm else None
@@ -142,11 +141,25 @@ def host_samples(values, dtype: str, shape_zyx) -> np.ndarray | None:
         return None
     n = int(np.prod(shape_zyx))
     view = values.numpy()
-    if dtype not in ("float32", "float16"):
+    if dtype != "float32":
         view = view.view(np.dtype(dtype).newbyteorder("<"))
     view = view[:n].reshape(shape_zyx)
     view.flags.writeable = False
     return view
+
+
+def half_to_float(h):
+    """The IEEE half-precision numbers with bit patterns ``h`` (``mi.UInt32``, in the
+    low 16 bits) as ``mi.Float``, exactly: normal halves by moving the exponent and
+    mantissa into float32's fields, subnormal ones (and zeros) as ``mantissa * 2^-24``,
+    the sign copied (so -0 stays -0). Infinities and NaNs are not decoded (samples are
+    checked finite when the volume is read)."""
+    mag = h & 0x7FFF
+    sign = (h & 0x8000) << 16
+    normal = dr.reinterpret_array(mi.Float, ((mag << 13) + 0x38000000) | sign)
+    small = mi.Float(mag) * (2.0 ** -24)
+    small = dr.select(sign != 0, -small, small)
+    return dr.select(mag >= 0x0400, normal, small)
 
 
 def trilinear(c, u):
@@ -180,14 +193,14 @@ class GridStore:
         (:func:`upload_samples`), widened in registers (exact for every stored type)."""
         if self.dtype == "float32":
             return gather(self.values, index, active)
-        if self.dtype == "float16":
-            return mi.Float(gather(self.values, index, active, mi.Float16))
-        # Packed integers: word index // k, then shift the sample to the top bits and
+        # Packed samples: word index // k, then shift the sample to the top bits and
         # back down (arithmetic shift for the signed types: sign extension)
         bits = 8 if self.dtype in ("uint8", "int8") else 16
         log_k = 2 if bits == 8 else 1
         word = gather(self.values, index >> log_k, active, mi.UInt32)
         top = word << (32 - bits - ((index & ((1 << log_k) - 1)) * bits))
+        if self.dtype == "float16":
+            return half_to_float(top >> 16)
         if self.dtype[0] == "u":
             return mi.Float(top >> (32 - bits))
         return mi.Float(dr.reinterpret_array(mi.Int32, top) >> (32 - bits))

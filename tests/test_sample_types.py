@@ -168,3 +168,19 @@ def test06_widened_in_registers(mi):
         grid = GridStore(values=buffer, shape_xyz=(len(a), 1, 1), dtype=name)
         got = np.array(grid.value(mi.UInt32(np.arange(len(a))), True))
         np.testing.assert_array_equal(got, a.astype(np.float32), err_msg=dtype)
+
+
+def test07_every_float16_reads_back_exactly(mi):
+    """float16 samples are gathered as packed 32-bit words and decoded in registers
+    (``grid.half_to_float``): every finite half, normal, subnormal and both zeros, at
+    both positions in a word, reads back as numpy's float32 of it, bit for bit."""
+    from isomitsuba.grid import GridStore, upload_samples
+    bits = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16)
+    halves = bits.view(np.float16)
+    halves = halves[np.isfinite(halves)]                    # 63490 of them
+    for a in (halves, np.roll(halves, 1)):                  # each at both word halves
+        buffer, name = upload_samples(a)
+        assert name == "float16"
+        grid = GridStore(values=buffer, shape_xyz=(len(a), 1, 1), dtype=name)
+        got = np.array(grid.value(mi.UInt32(np.arange(len(a))), True), np.float32)
+        np.testing.assert_array_equal(got.view(np.uint32), a.astype(np.float32).view(np.uint32))
