@@ -8,7 +8,8 @@ skip surface, so the test demands equality (below the cap)."""
 import numpy as np
 import pytest
 
-from isomitsuba.traversal.macrocell import (MAX_DISTANCE, brick_minmax, empty_distance,
+from isomitsuba.traversal.macrocell import (MAX_DISTANCE, brick_minmax,
+                                            cell_straddle_bits, empty_distance,
                                             occupied_box)
 
 
@@ -92,3 +93,28 @@ def test05_occupied_box_brute_force(brick):
     assert hi == np.minimum((occ.max(0) + 1) * brick, np.array(shape[::-1]) - 1).tolist()
     # An iso-value nothing reaches: an empty box
     assert occupied_box(mins, maxs, 99.0, brick, shape[::-1])[1] == [-1.0] * 3
+
+
+@pytest.mark.parametrize("shape", [(5, 7, 9), (2, 2, 2), (4, 3, 6), (8, 8, 8)])
+@pytest.mark.parametrize("dtype", ["uint8", "int16", "float32"])
+def test06_cell_straddle_bits_brute_force(shape, dtype):
+    """Per 2^3 brick, bit dx + 2 dy + 4 dz is set exactly where that cell's 8 corners
+    have min <= iso <= max (iso at a sample value: touching corners count), clear for
+    cells beyond the grid (odd node counts: partial bricks)."""
+    rng = np.random.default_rng(6)
+    v = rng.integers(0, 12, size=shape).astype(dtype)
+    for iso in (5.0, 5.5, 0.0, 11.0, -1.0):
+        bits = cell_straddle_bits(v, iso)
+        cz, cy, cx = (n - 1 for n in shape)
+        assert bits.shape == (-(-cz // 2), -(-cy // 2), -(-cx // 2))
+        for k, j, i in np.ndindex(bits.shape):
+            want = 0
+            for dz in (0, 1):
+                for dy in (0, 1):
+                    for dx in (0, 1):
+                        z, y, x = 2 * k + dz, 2 * j + dy, 2 * i + dx
+                        if z < cz and y < cy and x < cx:
+                            c = v[z:z + 2, y:y + 2, x:x + 2]
+                            if c.min() <= iso <= c.max():
+                                want |= 1 << (dx + 2 * dy + 4 * dz)
+            assert bits[k, j, i] == want, (iso, k, j, i)

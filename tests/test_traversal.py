@@ -44,6 +44,22 @@ def test01_skipping_does_not_change_the_first_hit(setup, kw):
     assert np.array_equal(t[fin], base[fin])
 
 
+def test01b_cell_bits_at_an_iso_value_of_the_samples(mi):
+    """macrocell at brick 2 steps over cells whose corners do not straddle the
+    iso-value; at an iso-value the samples take (corners exactly at it count as
+    crossings) it still finds dda's hits, bit for bit."""
+    from isomitsuba.shape import IsoSurface
+    o, d = brain_rays(np.random.default_rng(5), 3000, spread=50)
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T))
+    t = {}
+    for traversal in ("dda", "macrocell"):
+        iso = IsoSurface({"filename": brainsmall_path(), "iso": 65, "traversal": traversal})
+        t[traversal] = np.array(iso.ray_intersect_preliminary(ray).t, np.float64)
+    assert iso.grid_traversal.skip.cell_bits
+    assert np.isfinite(t["dda"]).sum() > 1000
+    assert np.array_equal(t["macrocell"], t["dda"])
+
+
 @pytest.mark.parametrize("step", [0.25, 1.0])
 def test02_march_hits_are_roots_and_misses_are_thin(setup, step):
     trace, base, o, d, values = setup

@@ -11,7 +11,12 @@ kernel reads is derived from it per iso-value, in a few milliseconds: for every 
 the Chebyshev (chessboard) distance, in bricks, to the nearest brick that may hold the
 surface. A ray in a brick at distance ``D > 0`` can leap across the whole cube of
 ``(2D - 1)^3`` bricks around it, which is empty by construction. That is one byte per
-brick, and far fewer loop iterations than stepping brick by brick.
+brick, and far fewer loop iterations than stepping brick by brick. At the default brick
+of 2 a second byte says which of the brick's 8 cells straddle the iso-value
+(:func:`cell_straddle_bits`): in a brick that may hold the surface, the loop steps
+over the other cells without gathering their corners (about half the cells it used
+to test in BrainSmall; the kernel 5 % faster, path tracing on AVX2 kernels 9 %,
+docs/perf.md).
 
 That rebuild is proportional to the number of bricks: ~0.2 s for the 16.7 M bricks of
 a 512^3 volume. Above :data:`TWO_LEVEL_BRICKS` bricks (``levels="auto"``) the
@@ -31,6 +36,7 @@ traversal that needs them and for the box rays are clipped to.
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -337,6 +343,66 @@ class MinMaxBricks:
         return self._built[size]
 
 
+def cell_straddle_bits(values: np.ndarray, iso: float) -> np.ndarray:
+    """Per brick of 2^3 cells of the node grid ``values`` ((Z, Y, X), any stored
+    type), one byte: bit ``dx + 2 dy + 4 dz`` set where cell ``(2 bx + dx, 2 by + dy,
+    2 bz + dz)`` has corners on both sides of ``iso`` or at it (its min <= iso <= max),
+    i.e. where its trilinear interpolant may reach ``iso``; clear for the others and
+    for cells beyond the grid. ``iso`` is rounded to float32 first, as the kernel
+    compares the samples with it (the samples are exact in float32). Shape ``(Mz, My,
+    Mx)`` as :func:`brick_minmax` at brick 2. O(samples) per iso-value: two compares
+    per sample, then separable ORs of bytes over each cell's corners, in four slabs of
+    brick layers (:func:`for_slabs`, on every CPU)."""
+    values = np.asarray(values)
+    iso = np.float32(iso)
+    le, ge = iso, iso
+    if values.dtype.kind in "iu":
+        # Integer samples: the same tests against integers, without widening them
+        le, ge = math.floor(iso), math.ceil(iso)
+    nz, ny, nx = values.shape
+    cz, cy, cx = nz - 1, ny - 1, nx - 1
+    mz, my, mx = -(-cz // 2), -(-cy // 2), -(-cx // 2)
+    bits = np.zeros((mz, my, mx), np.uint8)
+
+    def layers(k0, k1):
+        v = values[2 * k0:min(2 * k1, nz - 1) + 1]      # nodes of the slab's cells
+        # Per node 1 (<= iso) | 2 (>= iso), OR-ed over each cell's corners (one axis
+        # at a time, bytes): 3 where the cell has corners on both sides or at iso
+        side = (v <= le).view(np.uint8) | ((v >= ge).view(np.uint8) << 1)
+        side = side[..., :-1] | side[..., 1:]
+        side = side[:, :-1] | side[:, 1:]
+        cell = (side[:-1] | side[1:]) == 3              # (cells of the slab, cy, cx)
+        out = bits[k0:k1]
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    part = cell[dz::2, dy::2, dx::2]
+                    out[:part.shape[0], :part.shape[1], :part.shape[2]] |= \
+                        part.astype(np.uint8) << (dx + 2 * dy + 4 * dz)
+
+    for_slabs(layers, mz, max(1, -(-mz // 4)))
+    return bits
+
+
+def pack_halves(values: np.ndarray, jit: bool):
+    """The uint16 ``values`` (flat) as the device array :func:`gather_half` reads: two
+    per little-endian UInt32 word (as :func:`pack_bytes`). Scalar variants keep them."""
+    values = np.ascontiguousarray(values, dtype=np.uint16).ravel()
+    if not jit:
+        return values
+    if len(values) % 2:
+        values = np.concatenate([values, np.zeros(1, np.uint16)])
+    return dr.copy(mi.UInt32(values.view("<u4")))
+
+
+def gather_half(words, index, active):
+    """Entry ``index`` of :func:`pack_halves`'s array, as ``mi.UInt32``."""
+    if not dr.is_jit_v(mi.Float):
+        return int(gather(words, index, active))
+    word = gather(words, index >> 1, active, mi.UInt32)
+    return (word >> ((index & 1) << 4)) & 0xFFFF
+
+
 def pack_bytes(values: np.ndarray, jit: bool):
     """The uint8 ``values`` (flat) as the device array the kernel reads with
     :func:`gather_byte`: four per little-endian UInt32 word (byte ``i % 4`` of word
@@ -366,31 +432,43 @@ class BrickDistance:
     """Skip structure of :class:`Macrocell`: per brick of ``brick``^3 cells (flat in
     (Mz, My, Mx) order over ``bricks_xyz`` = (Mx, My, Mz)), the Chebyshev distance in
     bricks to the nearest brick that may hold the iso-value (0: this one may), one byte
-    each, four to a UInt32 word (:func:`pack_bytes`); ``cells_xyz``: cells along X, Y,
-    Z. Every field is a dataclass field (see :class:`~isomitsuba.grid.GridStore`)."""
+    each, four to a UInt32 word (:func:`pack_bytes`); with ``cell_bits`` (brick 2) two
+    bytes each, two to a word (:func:`pack_halves`): the distance in the low byte, the
+    brick's :func:`cell_straddle_bits` in the high one. ``cells_xyz``: cells along X,
+    Y, Z. Every field is a dataclass field (see :class:`~isomitsuba.grid.GridStore`)."""
     brick: int
     bricks_xyz: tuple
     cells_xyz: tuple
     distance: object = None
+    cell_bits: bool = False
 
     def box(self, idx, iso, active):
         """The box the loop looks at for cell ``idx``: ``(occupied, lo, size)``, with
         ``lo`` and ``size`` in cells per axis. That is the cell itself where its brick
-        may hold the iso-value, else the cube of bricks within Chebyshev distance
-        ``D - 1`` of its brick (all empty), clipped to the grid."""
+        may hold the iso-value (``occupied`` where, with ``cell_bits``, the cell's own
+        corners straddle it too: else the loop steps over it untested), else the cube
+        of bricks within Chebyshev distance ``D - 1`` of its brick (all empty), clipped
+        to the grid."""
         shift = self.brick.bit_length() - 1
         bx, by, _ = self.bricks_xyz
         # One axis at a time: scalar ops trace faster (see traversal/dda.py)
         m = [idx[a] >> shift for a in range(3)]
         b = mi.UInt32(m[0]) + bx * (mi.UInt32(m[1]) + by * mi.UInt32(m[2]))
-        dist = gather_byte(self.distance, b, active)
-        occupied = dist == 0
+        if self.cell_bits:
+            entry = gather_half(self.distance, b, active)
+            dist = mi.Int32(entry & 0xFF)
+            near = dist == 0
+            bit = mi.UInt32((idx[0] & 1) | ((idx[1] & 1) << 1) | ((idx[2] & 1) << 2))
+            occupied = near & (((entry >> (bit + 8)) & 1) != 0)
+        else:
+            dist = gather_byte(self.distance, b, active)
+            occupied = near = dist == 0
         box_lo, box_size = [], []
         for a in range(3):
             lo = dr.maximum((m[a] - (dist - 1)) << shift, 0)
             hi = dr.minimum((m[a] + dist) << shift, self.cells_xyz[a])
-            box_lo.append(dr.select(occupied, idx[a], lo))
-            box_size.append(dr.select(occupied, 1, hi - lo))
+            box_lo.append(dr.select(near, idx[a], lo))
+            box_size.append(dr.select(near, 1, hi - lo))
         return occupied, mi.Vector3i(*box_lo), mi.Vector3i(*box_size)
 
 
@@ -634,6 +712,7 @@ class Macrocell(CellTraversal):
         return size
 
     def build(self, values, bricks):
+        self._values = None
         cells = tuple(n - 1 for n in values.shape[::-1])
         self._mins, self._maxs = bricks(self.brick)
         self.two_level = (self._mins.size > TWO_LEVEL_BRICKS if self.levels == "auto"
@@ -641,7 +720,12 @@ class Macrocell(CellTraversal):
         if not self.two_level:
             # The min-max bricks stay on the CPU: the kernel reads only the distances
             # derived from them per iso-value (set_iso)
-            self.skip = BrickDistance(self.brick, self._mins.shape[::-1], cells)
+            self.skip = BrickDistance(self.brick, self._mins.shape[::-1], cells,
+                                      cell_bits=self.brick == 2)
+            if self.skip.cell_bits:
+                # The samples (the grid store's host view on LLVM, not a copy), for the
+                # per-iso cell bits
+                self._values = values
             return
         coarse = coarse_size(values.shape[::-1], self.brick) if self.coarse == "auto" \
             else self.coarse
@@ -666,7 +750,12 @@ class Macrocell(CellTraversal):
         jit = dr.is_jit_v(mi.Float)
         if not self.two_level:
             dist = empty_distance(self._mins, self._maxs, iso).ravel()
-            self.skip.distance = pack_bytes(dist, jit)
+            if self.skip.cell_bits:
+                entries = dist.astype(np.uint16)
+                entries |= cell_straddle_bits(self._values, iso).ravel().astype(np.uint16) << 8
+                self.skip.distance = pack_halves(entries, jit)
+            else:
+                self.skip.distance = pack_bytes(dist, jit)
             return
         dist = empty_distance(self._cmins, self._cmaxs, iso).ravel()
         q_lo, q_hi = self._codes.iso_codes(iso)
