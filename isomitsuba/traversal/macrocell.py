@@ -749,13 +749,17 @@ class Macrocell(CellTraversal):
     def set_iso(self, iso):
         jit = dr.is_jit_v(mi.Float)
         if not self.two_level:
-            dist = empty_distance(self._mins, self._maxs, iso).ravel()
-            if self.skip.cell_bits:
-                entries = dist.astype(np.uint16)
-                entries |= cell_straddle_bits(self._values, iso).ravel().astype(np.uint16) << 8
-                self.skip.distance = pack_halves(entries, jit)
-            else:
+            if not self.skip.cell_bits:
+                dist = empty_distance(self._mins, self._maxs, iso).ravel()
                 self.skip.distance = pack_bytes(dist, jit)
+                return
+            # The bits (O(samples)) beside the distances (O(bricks)): numpy releases
+            # the GIL, so the two take about as long as the longer one
+            with ThreadPoolExecutor(1) as pool:
+                bits = pool.submit(cell_straddle_bits, self._values, iso)
+                entries = empty_distance(self._mins, self._maxs, iso).ravel().astype(np.uint16)
+                entries |= bits.result().ravel().astype(np.uint16) << 8
+            self.skip.distance = pack_halves(entries, jit)
             return
         dist = empty_distance(self._cmins, self._cmaxs, iso).ravel()
         q_lo, q_hi = self._codes.iso_codes(iso)
