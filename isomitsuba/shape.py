@@ -266,9 +266,10 @@ class IsoSurface:
         if shared is not None:
             grid, self._bricks, self._value_scale = shared
             self.grid_traversal.build(self._bricks.values, self._bricks)
-            return grid
-        grid = self._upload_grid()
-        _GRIDS[self.volume][key] = (grid, self._bricks, self._value_scale)
+        else:
+            grid = self._upload_grid()
+            _GRIDS[self.volume][key] = (grid, self._bricks, self._value_scale)
+        self.grid_traversal.bind_grid(grid)
         return grid
 
     def _upload_grid(self) -> GridStore:

@@ -118,3 +118,27 @@ def test06_cell_straddle_bits_brute_force(shape, dtype):
                             if c.min() <= iso <= c.max():
                                 want |= 1 << (dx + 2 * dy + 4 * dz)
             assert bits[k, j, i] == want, (iso, k, j, i)
+
+
+@pytest.mark.usefixtures("variant")
+@pytest.mark.parametrize("shape", [(5, 7, 9), (2, 2, 2), (6, 4, 3), (9, 8, 8)])
+@pytest.mark.parametrize("dtype", ["uint8", "int16", "uint16", "float16", "float32"])
+def test07_cell_bits_kernel_equals_numpy(mi, dr, shape, dtype):
+    """The entries the loop reads (distance | cell bits << 8, two to a word), built by
+    the Dr.Jit kernel on the grid store (every stored type, odd shapes: partial words
+    and bricks), equal those of the numpy functions, for iso-values at and between the
+    samples' values."""
+    from isomitsuba.shape import IsoSurface
+    from isomitsuba.traversal.macrocell import pack_halves
+    rng = np.random.default_rng(7)
+    v = rng.integers(0, 12, size=shape).astype(dtype)
+    v.flat[0], v.flat[-1] = 0, 11                   # the data range: 0 .. 11
+    surface = IsoSurface(v, iso=5.0)
+    trav = surface.grid_traversal
+    assert trav.skip.cell_bits and trav._grid is not None
+    for iso in (5.0, 5.5, 1.0, 10.0, 3.25):       # strictly inside the data range
+        surface.set_iso(iso)
+        d = empty_distance(trav._mins, trav._maxs, iso).ravel().astype(np.uint16)
+        want = pack_halves(d | (cell_straddle_bits(v, iso).ravel().astype(np.uint16) << 8),
+                           True)
+        assert np.array_equal(np.array(trav.skip.distance), np.array(want)), iso

@@ -50,6 +50,11 @@ class Traversal:
         X)); ``bricks(size)`` gives the (min, max) of every ``size``^3-cell brick (cached:
         :class:`~.macrocell.MinMaxBricks`)."""
 
+    def bind_grid(self, grid) -> None:
+        """Called after :meth:`build` with the shape's
+        :class:`~isomitsuba.grid.GridStore`, for traversals whose per-iso structures
+        are built by a Dr.Jit kernel from the samples on the device."""
+
     def set_iso(self, iso: float) -> None:
         """Rebuild what depends on the iso-value (milliseconds at most: called by
         :meth:`IsoSurface.set_iso <isomitsuba.shape.IsoSurface.set_iso>`)."""

@@ -384,6 +384,55 @@ def cell_straddle_bits(values: np.ndarray, iso: float) -> np.ndarray:
     return bits
 
 
+def cell_bits_entries(grid, dist: np.ndarray, bricks_xyz, iso):
+    """The :class:`BrickDistance` entries of brick 2 (:func:`pack_halves`' layout: two
+    16-bit entries to a UInt32 word, the distance ``dist`` (uint8 per brick, flat) in
+    the low byte, :func:`cell_straddle_bits` in the high one), with the bits computed
+    in a Dr.Jit kernel from the grid store ``grid`` (its samples in their stored type,
+    :meth:`~isomitsuba.grid.GridStore.value`): per word, the 27 nodes of each of its
+    two bricks gathered and compared with ``iso`` (an opaque ``mi.Float``: an
+    iso-value change compiles nothing), each cell's 8 corners OR-ed. The same bits as
+    the numpy function (``tests/test_macrocell.py``), without a pass over the samples
+    on the CPU: O(bricks) kernel lanes."""
+    mx, my, mz = bricks_xyz
+    nx, ny, nz = grid.shape_xyz
+    n = mx * my * mz
+    dist_words = pack_bytes(dist, True)
+    p = dr.arange(mi.UInt32, -(-n // 2))
+    words = mi.UInt32(0)
+    for half in (0, 1):
+        b = 2 * p + half
+        valid = b < n
+        base = (2 * (b % mx), 2 * ((b // mx) % my), 2 * (b // (mx * my)))
+        le, ge = {}, {}
+        for k in range(3):
+            for j in range(3):
+                for i in range(3):
+                    x, y, z = (dr.minimum(base[a] + o, size - 1) for a, o, size in
+                               zip(range(3), (i, j, k), (nx, ny, nz)))
+                    v = grid.value(x + nx * (y + ny * z), valid)
+                    le[i, j, k], ge[i, j, k] = v <= iso, v >= iso
+        bits = mi.UInt32(0)
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    inside = ((base[0] + dx < nx - 1) & (base[1] + dy < ny - 1) &
+                              (base[2] + dz < nz - 1))
+                    below, above = mi.Bool(False), mi.Bool(False)
+                    for c in CELL_CORNERS:
+                        key = (dx + c[0], dy + c[1], dz + c[2])
+                        below |= le[key]
+                        above |= ge[key]
+                    bits |= dr.select(inside & below & above,
+                                      mi.UInt32(1 << (dx + 2 * dy + 4 * dz)), 0)
+        entry = mi.UInt32(gather_byte(dist_words, b, valid)) | (bits << 8)
+        words |= dr.select(valid, entry << (16 * half), 0)
+    return words
+
+
+CELL_CORNERS = [(i, j, k) for k in (0, 1) for j in (0, 1) for i in (0, 1)]
+
+
 def pack_halves(values: np.ndarray, jit: bool):
     """The uint16 ``values`` (flat) as the device array :func:`gather_half` reads: two
     per little-endian UInt32 word (as :func:`pack_bytes`). Scalar variants keep them."""
@@ -711,8 +760,13 @@ class Macrocell(CellTraversal):
                                  f'got "{value}"')
         return size
 
+    def bind_grid(self, grid):
+        # The cell bits are built in a kernel on the grid store (set_iso)
+        self._grid = grid
+
     def build(self, values, bricks):
         self._values = None
+        self._grid = None
         cells = tuple(n - 1 for n in values.shape[::-1])
         self._mins, self._maxs = bricks(self.brick)
         self.two_level = (self._mins.size > TWO_LEVEL_BRICKS if self.levels == "auto"
@@ -753,12 +807,15 @@ class Macrocell(CellTraversal):
                 dist = empty_distance(self._mins, self._maxs, iso).ravel()
                 self.skip.distance = pack_bytes(dist, jit)
                 return
-            # The bits (O(samples)) beside the distances (O(bricks)): numpy releases
-            # the GIL, so the two take about as long as the longer one
-            with ThreadPoolExecutor(1) as pool:
-                bits = pool.submit(cell_straddle_bits, self._values, iso)
-                entries = empty_distance(self._mins, self._maxs, iso).ravel().astype(np.uint16)
-                entries |= bits.result().ravel().astype(np.uint16) << 8
+            dist = empty_distance(self._mins, self._maxs, iso).ravel()
+            if jit and self._grid is not None:
+                # The bits in a kernel on the grid store (O(bricks) lanes)
+                self.skip.distance = cell_bits_entries(
+                    self._grid, dist, self.skip.bricks_xyz, dr.opaque(mi.Float, iso))
+                dr.eval(self.skip.distance)
+                return
+            entries = dist.astype(np.uint16)
+            entries |= cell_straddle_bits(self._values, iso).ravel().astype(np.uint16) << 8
             self.skip.distance = pack_halves(entries, jit)
             return
         dist = empty_distance(self._cmins, self._cmaxs, iso).ravel()
