@@ -85,6 +85,10 @@ def test03_no_recompile(mi, dr, key, value):
     try:
         render(mi, s)
         dr.kernel_history()                                    # clear
+        # An update that changes nothing first: the kernels an update runs of its own
+        # (the macrocell's cell bits) are then known too
+        params["a.iso"] = float(params["a.iso"][0])
+        params.update()
         img0 = render(mi, s)
         first = {h for h, _ in jit_kernels(dr)}
         params[f"a.{key}"] = mi.TensorXf(field(bump=0.1)) if value == "bumped" else value

@@ -670,6 +670,7 @@ def test16_kernel_reuse_across_iso_and_camera(mods):
         dr.kernel_history()                                    # clear
         params["sensor.to_world"] = look([0, 0, 4], [0, 0, 0], [0, 1, 0])   # see above
         params.update()
+        iso.set_iso(10.0)          # the same iso-value: its own kernels (cell bits) known
         img0 = np.array(mi.render(scene, spp=1, seed=0))
         first = jit_kernels(dr)
 
@@ -685,7 +686,8 @@ def test16_kernel_reuse_across_iso_and_camera(mods):
         dr.set_flag(dr.JitFlag.KernelHistory, flag)
 
     # The render kernel is the largest one; the camera update adds two small kernels
-    # (its transforms), which the first update above launched already
+    # (its transforms), which the first update above launched already, and set_iso the
+    # macrocell's cell bits, which the first set_iso above launched
     assert first, "no JIT kernel recorded for the first render"
     render_kernel = max(first, key=lambda k: k[2])[0]
     known = {h for h, _, _ in first}
