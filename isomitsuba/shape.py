@@ -338,6 +338,18 @@ class IsoSurface:
         self._grid = self._build_grid()
         self.set_iso(self._iso_value)
 
+    def host_samples(self) -> np.ndarray:
+        """The volume's samples ((Z, Y, X), in their stored type) for work on the CPU
+        (histograms, statistics) without reading a memory-mapped file again: the grid
+        store's zero-copy host view where the device memory is host memory (LLVM) and
+        the samples are stored unscaled, else the Volume's data (which, for a file,
+        touches its pages again: they then count in the process's memory)."""
+        if self._value_scale == 1.0:
+            view = host_samples(self._grid.values, self._grid.dtype, self.volume.data.shape)
+            if view is not None:
+                return view
+        return self.volume.data
+
     @property
     def brick(self) -> int:
         """Cells per brick edge of the ``macrocell`` traversal; 0 for the others."""

@@ -164,6 +164,9 @@ def test05_a_mapped_file_is_copied_once(mi, dr, tmp_path, dtype):
     assert not np.shares_memory(host, v.data)
     shape = IsoSurface(v, iso=100.5)
     assert np.shares_memory(shape._bricks.values, shape._grid.values.numpy())
+    # what the CPU reads later (the viewer's histogram) is that buffer too, not the file
+    assert np.shares_memory(shape.host_samples(), shape._grid.values.numpy())
+    assert np.array_equal(shape.host_samples(), data)
     for got, want in zip(shape._bricks(2), brick_minmax(data, 2)):
         assert np.array_equal(got, want)
     even = Volume(gyroid_ball(20, dtype))               # 8000 samples: whole words

@@ -202,3 +202,45 @@ def test06_scene_file_with_two_surfaces(viewer_modules, tmp_path):
         assert (ours.sum(axis=2) > 0.5).mean() > 0.05     # the head, not just the sky
     finally:
         s.close()
+
+
+VIEWER_RSS = r"""
+import json, sys
+import numpy as np
+import isomitsuba
+isomitsuba.set_variant("llvm_ad_rgb")
+from isomitsuba.viewer import server, session
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+s = session.Session(server.load_source(sys.argv[1], iso=100.5), max_spp=1)
+print(json.dumps({"file": status("RssFile"), "bins": len(s.stats["histogram"]),
+                  "counts": int(sum(s.stats["histogram"])),
+                  "suggestions": len(s.stats["suggestions"])}))
+s.close()
+"""
+
+
+@pytest.mark.slow
+def test07_session_does_not_read_the_file_again(tmp_path):
+    """The viewer's histogram and suggestions read the samples the shape holds (the
+    grid store's host view), not the memory-mapped file: after a session on a 16 MiB
+    .npy the file's pages are not resident in the viewer's process (the shape's upload
+    released them; reading volume.data again brought all of them back: +16 MiB)."""
+    import json
+    import subprocess
+    import sys
+    from isomitsuba.study.fields import gyroid_ball
+    files = {}
+    for n in (24, 256):                    # a tiny volume: the same session, no pages
+        files[n] = tmp_path / f"g{n}.npy"
+        np.save(files[n], gyroid_ball(n, "uint8"))
+    got = {}
+    for n, path in files.items():
+        out = subprocess.run([sys.executable, "-c", VIEWER_RSS, str(path)],
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        got[n] = json.loads(out.stdout.strip().splitlines()[-1])
+        assert got[n]["counts"] == n ** 3 and got[n]["suggestions"] >= 1
+    extra = got[256]["file"] - got[24]["file"]
+    assert extra < 4 << 20, extra / 2 ** 20

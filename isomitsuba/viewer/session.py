@@ -144,14 +144,16 @@ class Session:
         return state
 
     def _volume_stats(self):
-        """Data range, histogram and suggested iso-values of the first surface's volume."""
+        """Data range, histogram and suggested iso-values of the first surface's volume
+        (from the samples the shape holds: a memory-mapped file is not read again)."""
         volume = self.isos[0].volume
+        samples = self.isos[0].host_samples()
         lo, hi = (float(v) for v in volume.value_range)
-        counts, edges = np.histogram(volume.data, bins=HISTOGRAM_BINS, range=(lo, hi))
+        counts, edges = np.histogram(samples, bins=HISTOGRAM_BINS, range=(lo, hi))
         self.stats = {
             "range": [lo, hi],
             "histogram": counts.tolist(),
-            "suggestions": [{"values": [s.value], "how": s.how} for s in suggest(volume.data)],
+            "suggestions": [{"values": [s.value], "how": s.how} for s in suggest(samples)],
             "shape": list(volume.shape_xyz),
         }
 
