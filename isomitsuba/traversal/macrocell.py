@@ -809,9 +809,11 @@ class Macrocell(CellTraversal):
                 return
             dist = empty_distance(self._mins, self._maxs, iso).ravel()
             if jit and self._grid is not None:
-                # The bits in a kernel on the grid store (O(bricks) lanes)
-                self.skip.distance = cell_bits_entries(
-                    self._grid, dist, self.skip.bricks_xyz, dr.opaque(mi.Float, iso))
+                # The bits in a kernel on the grid store (O(bricks) lanes); never
+                # differentiated, whatever the samples' gradients
+                with dr.suspend_grad():
+                    self.skip.distance = cell_bits_entries(
+                        self._grid, dist, self.skip.bricks_xyz, dr.opaque(mi.Float, iso))
                 dr.eval(self.skip.distance)
                 return
             entries = dist.astype(np.uint16)
