@@ -393,12 +393,15 @@ def cell_bits_entries(grid, dist: np.ndarray, bricks_xyz, iso):
     two bricks gathered and compared with ``iso`` (an opaque ``mi.Float``: an
     iso-value change compiles nothing), each cell's 8 corners OR-ed. The same bits as
     the numpy function (``tests/test_macrocell.py``), without a pass over the samples
-    on the CPU: O(bricks) kernel lanes."""
-    mx, my, mz = bricks_xyz
-    nx, ny, nz = grid.shape_xyz
+    on the CPU: O(bricks) kernel lanes. The sizes are opaque too: one kernel for every
+    volume of a sample type (the render kernel is compiled per grid size anyway, this
+    one is not)."""
+    lanes = -(-int(np.prod(bricks_xyz)) // 2)
+    mx, my, mz = (dr.opaque(mi.UInt32, m) for m in bricks_xyz)
+    nx, ny, nz = (dr.opaque(mi.UInt32, m) for m in grid.shape_xyz)
     n = mx * my * mz
     dist_words = pack_bytes(dist, True)
-    p = dr.arange(mi.UInt32, -(-n // 2))
+    p = dr.arange(mi.UInt32, lanes)
     words = mi.UInt32(0)
     for half in (0, 1):
         b = 2 * p + half
