@@ -212,7 +212,6 @@ class CellTraversal(Traversal):
         return (hit.found, hit.cell, mi.Float64(hit.s_cell) + mi.Float64(sigma), hit.steps,
                 hit.exhausted)
 
-
     def occluded(self, grid, method, o64, d64, o, d, s_end, iso, active, budget):
         # The loop's bracket decides the hit; the placement inside it does not
         return first_cell(grid, self.skip, o, d, s_end, iso, method.bracket, active,

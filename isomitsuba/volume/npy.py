@@ -101,7 +101,8 @@ def read_npy(path: str | os.PathLike, *, spacing=None, origin=None, nan=None) ->
     # a Fortran-order file is made C-contiguous by the Volume (its one copy, chunk by
     # chunk). Dropping size-1 axes reads the same in either order: no copy either way
     order = "F" if fortran else "C"
-    data = map_samples(path, dtype, count, offset, shape, order).reshape(spatial, order=order)
+    data = map_samples(path, dtype, count, offset, shape, order)
+    data = data.reshape(spatial, order=order)
     return make_volume(path, data,
                        spacing=(1.0, 1.0, 1.0) if spacing is None else spacing,
                        origin=(0.0, 0.0, 0.0) if origin is None else origin, nan=nan)
